@@ -1,0 +1,1 @@
+"""Robot- and sensor-facing drivers and their wire protocols (no simulation, no torch)."""

@@ -1,0 +1,1 @@
+"""Hardware-in-the-loop harness: process orchestration, scenarios, judging and reports."""

@@ -1,0 +1,110 @@
+"""Child processes of a HIL run: started in their own process group, logs kept, always reaped.
+
+Every process a run starts is registered; ``terminate_all`` (also run at interpreter exit and
+from the runner's signal handlers) sends SIGTERM to each group, waits, and SIGKILLs what is
+left, so an interrupted run leaves nothing behind.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import IO
+
+_LIVE: list[ManagedProcess] = []
+
+
+class ProcessFailedError(RuntimeError):
+    """A child exited early or did not produce what it promised; the message says which."""
+
+
+class ManagedProcess:
+    """One child process with stdout+stderr going to ``log_path``."""
+
+    def __init__(self, name: str, argv: Sequence[str], log_path: Path, env: dict[str, str] | None = None,
+                 cwd: Path | None = None) -> None:
+        self.name = name
+        self.argv = list(argv)
+        self.log_path = log_path
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        self._log: IO[bytes] = open(log_path, "wb")  # noqa: SIM115 - closed in wait()
+        self.proc = subprocess.Popen(
+            self.argv, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            env={**os.environ, **(env or {})}, cwd=cwd, start_new_session=True,
+        )
+        _LIVE.append(self)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def returncode(self) -> int | None:
+        return self.proc.poll()
+
+    def log_tail(self, lines: int = 30) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+        return "\n".join(text.splitlines()[-lines:])
+
+    def _signal_group(self, sig: int) -> None:
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(self.proc.pid, sig)
+
+    def terminate(self, timeout: float = 10.0) -> int:
+        """SIGTERM the process group, wait up to ``timeout`` s, then SIGKILL; returns the exit code
+        (negative = killed by that signal)."""
+        if self.alive():
+            self._signal_group(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self._signal_group(signal.SIGKILL)
+                self.proc.wait(5.0)
+        # Whatever the leader left in its group goes too.
+        self._signal_group(signal.SIGKILL)
+        return self.wait(0.0)
+
+    def wait(self, timeout: float | None) -> int:
+        code = self.proc.wait(timeout)
+        if not self._log.closed:
+            self._log.close()
+        if self in _LIVE:
+            _LIVE.remove(self)
+        return code
+
+
+def terminate_all(timeout: float = 5.0) -> None:
+    """Terminate every process this interpreter started and has not reaped."""
+    for proc in list(_LIVE):
+        proc.terminate(timeout)
+
+
+atexit.register(terminate_all)
+
+
+def wait_for_endpoints(path: Path, proc: ManagedProcess, timeout: float) -> dict:
+    """Wait until the simulator has written its endpoints file (JSON) and return it."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if not proc.alive():
+            raise ProcessFailedError(f"{proc.name} exited with {proc.returncode()} before writing {path.name}:\n"
+                                f"{proc.log_tail()}")
+        if path.exists():
+            try:
+                return json.loads(path.read_text())
+            except json.JSONDecodeError:
+                pass  # being written
+        time.sleep(0.05)
+    raise ProcessFailedError(f"{proc.name} wrote no endpoints within {timeout:.0f} s:\n{proc.log_tail()}")

@@ -1,0 +1,1 @@
+"""Everything that runs on the robot computer: runtime, perception, navigation, control, daemons."""

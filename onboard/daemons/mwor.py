@@ -1,0 +1,403 @@
+"""The ``mwor`` daemon: the Mecanum base's control process.
+
+Every control tick (50–100 Hz, absolute deadlines) it reads the OpenCR's control-table block
+in one READ, estimates the pose from wheel odometry and IMU yaw, runs the PI tracking law on
+the configured reference trajectory, and writes the body velocity in one WRITE; every 100 ms
+it writes the heartbeat. Every command sent and every state read goes to the telemetry log.
+
+Safety: the wheels are stopped (zero velocity written) on SIGTERM/SIGINT, on any error in the
+control step, and when the read stream fails; after ``safety.max_consecutive_failures``
+failed reads the link counts as lost, the daemon stops sending heartbeats (so the firmware
+holds the wheels at zero even if a write gets through) and reopens the port every
+``opencr.reconnect_period_s`` until the board answers again, then resumes tracking.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import signal
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Literal
+
+import numpy as np
+
+from drivers.opencr import OpenCRClient, OpenCRError, OpenCRState
+from onboard.control.mecanum import MecanumGeometry
+from onboard.control.pi_tracking import PITrackingConfig, PITrackingController, TrackingCommand
+from onboard.control.trajectories import Reference, Trajectory, make_trajectory
+from onboard.navigation.odometry import WheelImuOdometry, yaw_from_quaternion
+from onboard.runtime.clock import Clock, WallClock
+from onboard.runtime.config import bounded, load_config
+from onboard.runtime.health import HealthReporter
+from onboard.runtime.logging import get_logger, setup_logging
+from onboard.runtime.loop import FixedRateLoop, LoopTick
+from onboard.runtime.telemetry import TelemetryWriter
+
+log = get_logger("jetbridge.mwor")
+
+TrajectoryKind = Literal["line", "circle", "figure_eight", "rounded_square"]
+WhenDone = Literal["hold", "stop", "exit"]
+
+
+@dataclass(frozen=True)
+class OpenCRLinkConfig:
+    """Serial endpoint of the OpenCR (a /dev/ttyACM* device, or a simulator's pty)."""
+
+    port: str = "/dev/ttyACM0"
+    baudrate: int = bounded(1_000_000, gt=0, doc="serial baud rate")
+    response_timeout_s: float = bounded(0.02, gt=0.0, le=1.0, doc="bound on one transaction (s)")
+    heartbeat_period_s: float = bounded(0.1, gt=0.0, le=0.4, doc="heartbeat write period (s)")
+    reconnect_period_s: float = bounded(0.5, gt=0.0, le=10.0, doc="port reopen interval (s)")
+    startup_timeout_s: float = bounded(10.0, gt=0.0, doc="how long to wait for the board at start (s)")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Control loop rate (Hz) and PI gains per axis x, y, θ."""
+
+    rate_hz: float = bounded(50.0, ge=10.0, le=200.0, doc="control loop rate (Hz)")
+    kp: tuple[float, float, float] = (3.0, 3.0, 3.0)
+    ki: tuple[float, float, float] = (1.5, 1.5, 1.5)
+    integral_limit: tuple[float, float, float] = (0.1, 0.1, 0.2)
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    """Reference trajectory; unset parameters take the trajectory's own defaults."""
+
+    kind: TrajectoryKind = "figure_eight"
+    duration: float = bounded(30.0, gt=0.0, doc="tracking time (s)")
+    start_delay_s: float = bounded(1.0, ge=0.0, doc="hold at the start before tracking (s)")
+    heading: Literal["fixed", "tangent"] = "fixed"
+    speed: float | None = None
+    radius: float | None = None
+    half_length: float | None = None
+    half_width: float | None = None
+    period: float | None = None
+    side: float | None = None
+    corner_radius: float | None = None
+    direction: float | None = None
+
+    def __post_init__(self) -> None:
+        self.build()  # an impossible combination is a configuration error, found at load time
+
+    def build(self) -> Trajectory:
+        params = {k: v for k, v in asdict(self).items()
+                  if k not in ("kind", "start_delay_s") and v is not None}
+        try:
+            return make_trajectory(self.kind, **params)
+        except TypeError as exc:
+            raise ValueError(f"trajectory {self.kind!r} does not take these parameters: {exc}") from None
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    max_consecutive_failures: int = bounded(3, ge=1, le=50, doc="failed reads before the link counts as lost")
+    when_done: WhenDone = "hold"
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """Where the telemetry log (MCAP) and the health file (JSON) go; unset = not written."""
+
+    telemetry: Path | None = None
+    health: Path | None = None
+    health_period_s: float = bounded(1.0, gt=0.0, doc="health line/file period (s)")
+
+
+@dataclass(frozen=True)
+class MworConfig:
+    opencr: OpenCRLinkConfig = field(default_factory=OpenCRLinkConfig)
+    geometry: MecanumGeometry = field(default_factory=MecanumGeometry)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+
+class MworDaemon:
+    """One control step per tick; the caller owns the loop (so tests can run it in sim time)."""
+
+    def __init__(self, config: MworConfig, client: OpenCRClient, clock: Clock,
+                 telemetry: TelemetryWriter | None = None, health: HealthReporter | None = None) -> None:
+        self.config = config
+        self.client = client
+        self.clock = clock
+        self.telemetry = telemetry
+        self.health = health
+        self.trajectory = config.trajectory.build()
+        self.controller = PITrackingController(
+            PITrackingConfig(kp=config.control.kp, ki=config.control.ki,
+                             integral_limit=config.control.integral_limit), config.geometry)
+        self.odometry = WheelImuOdometry(config.geometry)
+        self.link_up = True
+        self.failures = 0
+        self.link_losses = 0
+        self.state_reads = 0
+        self.commands_sent = 0
+        self.last_error: str | None = None
+        self.last_command: TrackingCommand | None = None
+        self._t_start: float | None = None
+        self._last_step: float | None = None
+        self._last_heartbeat = -math.inf
+        self._last_reconnect = -math.inf
+        self._errors_sq_sum = 0.0
+        self._errors_n = 0
+        self._error_max = 0.0
+        self._cpu0 = time.process_time()
+        self._wall0 = time.monotonic()
+
+    # --- the control step -----------------------------------------------------------------
+    def step(self, tick: LoopTick | None = None) -> bool:
+        """One control cycle; returns False when the mission asks the daemon to exit."""
+        now = self.clock.now()
+        if not self.link_up:
+            self._try_reconnect(now)
+            self._publish_health(now)
+            return True
+        try:
+            state = self.client.read_state()
+        except OpenCRError as exc:
+            self._read_failed(now, exc)
+            self._publish_health(now)
+            return True
+        self.failures = 0
+        self.state_reads += 1
+        if self._t_start is None:
+            self._t_start = now + self.config.trajectory.start_delay_s
+        yaw = yaw_from_quaternion(*state.imu.orientation_wxyz)
+        pose = self.odometry.update(np.array([w.position for w in state.wheels]), yaw)
+        keep_going, command = self._command(now, pose)
+        try:
+            self.client.set_body_velocity(*command.body_velocity)
+            self.commands_sent += 1
+            if now - self._last_heartbeat >= self.config.opencr.heartbeat_period_s:
+                self.client.send_heartbeat()
+                self._last_heartbeat = now
+        except OpenCRError as exc:
+            self._read_failed(now, exc)
+        self.last_command = command
+        self._log(now, state, pose, command)
+        self._publish_health(now)
+        return keep_going
+
+    def _command(self, now: float, pose: np.ndarray) -> tuple[bool, TrackingCommand]:
+        assert self._t_start is not None
+        t = now - self._t_start
+        dt = 0.0 if self._last_step is None else now - self._last_step
+        self._last_step = now
+        duration = self.config.trajectory.duration
+        if t < 0.0:
+            ref = self.trajectory.at(0.0)
+            return True, self.controller.update(pose, Reference(ref.pose, np.zeros(3)), 0.0)
+        if t <= duration:
+            ref = self.trajectory.at(t)
+            command = self.controller.update(pose, ref, dt)
+            self._errors_sq_sum += float(command.error[0] ** 2 + command.error[1] ** 2)
+            self._errors_n += 1
+            self._error_max = max(self._error_max, float(np.hypot(*command.error[:2])))
+            return True, command
+        end = self.trajectory.at(duration)
+        hold = self.controller.update(pose, Reference(end.pose, np.zeros(3)), dt)
+        if self.config.safety.when_done == "hold":
+            return True, hold
+        zero = TrackingCommand(np.zeros(4), np.zeros(3), np.zeros(3), hold.error, hold.integral, 1.0)
+        return self.config.safety.when_done != "exit", zero
+
+    # --- link loss and recovery ------------------------------------------------------------
+    def _read_failed(self, now: float, exc: OpenCRError) -> None:
+        self.failures += 1
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        log.warning("OpenCR transaction failed", extra={"error": self.last_error, "consecutive": self.failures})
+        self._best_effort_stop()
+        if self.failures >= self.config.safety.max_consecutive_failures and self.link_up:
+            self.link_up = False
+            self.link_losses += 1
+            self._last_reconnect = now
+            log.error("OpenCR link lost; wheels commanded to stop, heartbeat withheld, reconnecting",
+                      extra={"error": self.last_error, "port": self.config.opencr.port})
+            if self.telemetry is not None:
+                self.telemetry.log("/mwor/event", {"event": "link_lost", "error": self.last_error})
+
+    def _try_reconnect(self, now: float) -> None:
+        if now - self._last_reconnect < self.config.opencr.reconnect_period_s:
+            return
+        self._last_reconnect = now
+        try:
+            self.client.reopen(attempts=1)
+            self.client.set_body_velocity(0.0, 0.0, 0.0)
+            self.client.set_torque(True)
+        except OpenCRError as exc:
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            log.info("OpenCR not back yet", extra={"error": self.last_error})
+            return
+        self.link_up = True
+        self.failures = 0
+        self.odometry.resync()
+        self.controller.reset()
+        self._last_step = None
+        log.info("OpenCR link restored; tracking resumes", extra={"port": self.config.opencr.port})
+        if self.telemetry is not None:
+            self.telemetry.log("/mwor/event", {"event": "link_restored"})
+
+    def _best_effort_stop(self) -> None:
+        with contextlib.suppress(OpenCRError):
+            self.client.stop()
+
+    # --- start and stop ----------------------------------------------------------------------
+    def start(self) -> None:
+        """Wait for the board (bounded), identify it, enable torque, command zero velocity."""
+        deadline = self.clock.now() + self.config.opencr.startup_timeout_s
+        while True:
+            try:
+                self.client.open()
+                identity = self.client.identify()
+                break
+            except OpenCRError as exc:
+                if self.clock.now() >= deadline:
+                    raise
+                log.info("waiting for the OpenCR", extra={"port": self.config.opencr.port, "error": str(exc)})
+                self.client.close()
+                self.clock.sleep(0.2)
+        log.info("OpenCR identified", extra={"model_number": identity.model_number,
+                                             "model_information": identity.model_information,
+                                             "firmware_version": identity.firmware_version})
+        self.client.set_body_velocity(0.0, 0.0, 0.0)
+        self.client.set_torque(True)
+        self.client.send_heartbeat()
+        self._last_heartbeat = self.clock.now()
+        if self.telemetry is not None:
+            self.telemetry.log("/mwor/event", {"event": "started", **asdict(identity)})
+
+    def shutdown(self) -> None:
+        """Stop the wheels (a few tries), log the final figures and close the outputs."""
+        for _ in range(3):
+            try:
+                self.client.stop()
+                break
+            except OpenCRError as exc:
+                self.last_error = str(exc)
+        summary = self.summary()
+        log.info("mwor stopped", extra=summary)
+        if self.telemetry is not None:
+            self.telemetry.log("/mwor/event", {"event": "stopped", **summary})
+        if self.health is not None:
+            self.health.update(state="stopped", **summary)
+            self.health.maybe_publish(force=True)
+        self.client.close()
+
+    # --- reporting ---------------------------------------------------------------------------
+    def cpu_percent(self) -> float:
+        wall = time.monotonic() - self._wall0
+        return 100.0 * (time.process_time() - self._cpu0) / wall if wall > 0 else 0.0
+
+    def summary(self) -> dict[str, float | int | str | None]:
+        rms = math.sqrt(self._errors_sq_sum / self._errors_n) if self._errors_n else None
+        return {
+            "state_reads": self.state_reads,
+            "commands_sent": self.commands_sent,
+            "link_losses": self.link_losses,
+            "estimated_rms_error_m": rms,
+            "estimated_max_error_m": self._error_max if self._errors_n else None,
+            "cpu_percent": round(self.cpu_percent(), 2),
+            "last_error": self.last_error,
+        }
+
+    def _log(self, now: float, state: OpenCRState, pose: np.ndarray, command: TrackingCommand) -> None:
+        if self.telemetry is None:
+            return
+        wall = self.clock.wall()
+        self.telemetry.log("/mwor/state", {
+            "millis": state.millis,
+            "wheel_position": [w.position for w in state.wheels],
+            "wheel_velocity": [w.velocity for w in state.wheels],
+            "wheel_current": [w.current for w in state.wheels],
+            "imu_angular_velocity": state.imu.angular_velocity,
+            "imu_linear_acceleration": state.imu.linear_acceleration,
+            "imu_orientation_wxyz": state.imu.orientation_wxyz,
+            "battery_voltage": state.battery.voltage,
+            "pose": pose,
+        }, t=wall)
+        t_traj = now - self._t_start if self._t_start is not None else 0.0
+        ref = self.trajectory.at(min(max(t_traj, 0.0), self.config.trajectory.duration))
+        self.telemetry.log("/mwor/cmd", {
+            "t_trajectory": t_traj,
+            "reference_pose": ref.pose,
+            "reference_velocity": ref.velocity,
+            "body_velocity": command.body_velocity,
+            "wheel_speeds": command.wheel_speeds,
+            "error": command.error,
+            "saturation_scale": command.saturation_scale,
+        }, t=wall)
+
+    def _publish_health(self, now: float) -> None:
+        if self.health is None:
+            return
+        self.health.update(
+            state="running" if self.link_up else "fault",
+            link="up" if self.link_up else "lost",
+            last_error=self.last_error,
+            tracking_error_m=None if self.last_command is None else float(np.hypot(*self.last_command.error[:2])),
+            cpu_percent=round(self.cpu_percent(), 2),
+        )
+        line = self.health.maybe_publish()
+        if line:
+            log.info(line)
+
+
+def run(config: MworConfig, clock: Clock | None = None) -> int:
+    """Run the daemon until SIGINT/SIGTERM (or the mission's end with ``when_done = "exit"``)."""
+    clock = clock or WallClock()
+    telemetry = TelemetryWriter(config.output.telemetry) if config.output.telemetry else None
+    health = HealthReporter(config.output.health, period=config.output.health_period_s, clock=clock)
+    client = OpenCRClient(config.opencr.port, baudrate=config.opencr.baudrate,
+                          response_timeout_s=config.opencr.response_timeout_s)
+    daemon = MworDaemon(config, client, clock, telemetry, health)
+    loop = FixedRateLoop(config.control.rate_hz, clock, daemon.step, name="mwor-control")
+
+    def _on_signal(signum: int, _frame: FrameType | None) -> None:
+        log.info("signal received; stopping", extra={"signal": signal.Signals(signum).name})
+        loop.stop()
+
+    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    code = 0
+    try:
+        health.update(state="starting")
+        health.maybe_publish(force=True)
+        daemon.start()
+        log.info("tracking", extra={"trajectory": config.trajectory.kind, "rate_hz": config.control.rate_hz})
+        stats = loop.run()
+        log.info("control loop statistics", extra={"loop": stats.summary()})
+        if telemetry is not None:
+            telemetry.log("/mwor/loop", stats.summary())
+    except OpenCRError as exc:
+        log.error("OpenCR unavailable", extra={"error": f"{type(exc).__name__}: {exc}"})
+        code = 3
+    except Exception:
+        log.exception("control step failed; stopping the wheels")
+        code = 1
+    finally:
+        daemon.shutdown()
+        if telemetry is not None:
+            telemetry.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return code
+
+
+def main(config_path: str | Path, *, log_format: str = "json", log_level: str = "INFO") -> int:
+    """Entry point of ``jetbridge daemon mwor --config FILE``."""
+    setup_logging(log_level, fmt=log_format)
+    from onboard.runtime.config import ConfigError
+
+    try:
+        config = load_config(Path(config_path), MworConfig)
+    except ConfigError as exc:
+        logging.getLogger("jetbridge.mwor").error(str(exc))
+        return 2
+    return run(config)

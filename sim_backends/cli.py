@@ -1,0 +1,75 @@
+"""``jetbridge sim ROBOT``: simulator processes that hand out real endpoints.
+
+Contract (other tools rely on it): ``jetbridge sim mwor --endpoints PATH`` starts the
+simulator and, once its device answers a PING on its serial port, writes JSON to PATH with at
+least ``{"opencr": "<serial device path>"}``; it runs until SIGINT/SIGTERM and then exits 0,
+leaving nothing running.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import logging
+import signal
+import sys
+from pathlib import Path
+from types import FrameType
+
+if importlib.util.find_spec("pybullet") is None:  # the `sim` extra is not installed
+    raise ImportError("the simulators need the 'sim' extra (pip install 'jetbridge[sim]')")
+
+
+def _run_mwor(args: argparse.Namespace) -> int:
+    from onboard.runtime.logging import setup_logging
+    from sim_backends.mwor_sim import MworSimulator, write_json_atomic
+
+    setup_logging(args.log_level, fmt=args.log_format)
+    log = logging.getLogger("jetbridge.sim.mwor")
+    sim = MworSimulator(record=args.record)
+
+    def _on_signal(signum: int, _frame: FrameType | None) -> None:
+        sim.stop()
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, _on_signal)
+    try:
+        sim.start()
+        sim.check_answers()
+        endpoints = {"opencr": sim.serial_path, "robot": "mwor", "protocol": "dynamixel-2.0",
+                     "device_id": 200, "baudrate": 1_000_000}
+        if args.endpoints is not None:
+            write_json_atomic(args.endpoints, endpoints)
+        log.info("simulated OpenCR ready", extra=endpoints)
+        sim.run(args.duration)
+    finally:
+        figures = sim.figures()
+        sim.close()
+    log.info("simulator stopped", extra=figures)
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "sim", help="run a simulated robot whose devices speak the real wire protocols",
+        description="Run a simulator process. It serves the robot's devices on loopback transports "
+        "(a pty for serial devices) and writes the endpoints a daemon's config needs.")
+    robots = parser.add_subparsers(dest="robot", metavar="ROBOT", required=True)
+    mwor = robots.add_parser(
+        "mwor", help="Mecanum base: pybullet world + simulated OpenCR (DYNAMIXEL 2.0) on a pty",
+        description="Simulated OpenCR board (DYNAMIXEL Protocol 2.0, ID 200) on a pty, backed by a "
+        "pybullet Mecanum base. Runs in real time until SIGINT/SIGTERM, then exits 0.")
+    mwor.add_argument("--endpoints", type=Path, metavar="PATH",
+                      help='write {"opencr": "<serial path>", ...} here once the device answers')
+    mwor.add_argument("--record", type=Path, metavar="FILE.mcap",
+                      help="record ground truth and the device's received commands and applied goals")
+    mwor.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until signalled)")
+    mwor.add_argument("--log-format", choices=("json", "text"), default="json")
+    mwor.add_argument("--log-level", default="INFO")
+    mwor.set_defaults(func=_run_mwor)
+
+
+if __name__ == "__main__":
+    from onboard.cli import main
+
+    sys.exit(main(["sim", *sys.argv[1:]]))

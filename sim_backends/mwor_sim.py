@@ -1,0 +1,157 @@
+"""The MWOR simulator process: a pybullet Mecanum base behind a simulated OpenCR on a pty.
+
+The physics runs in real time (absolute deadlines) on the main thread; the OpenCR's serial
+side answers on the pty endpoint's thread; the firmware's 20 ms tick (heartbeat rule, wheel
+goals, sensor refresh) runs on the physics thread under the endpoint's lock. Ground truth and
+the device's own record of what it received and applied go to an MCAP file (``--record``),
+which the HIL harness judges a run by.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import serial
+
+from onboard.runtime.telemetry import TelemetryWriter
+from sim_backends.mecanum_world import MecanumWorld, MecanumWorldConfig
+from sim_backends.opencr.device import SimulatedOpenCR
+from sim_backends.opencr.protocol2 import build_packet
+from sim_backends.opencr.pty_link import PtySerialEndpoint
+
+log = logging.getLogger("jetbridge.sim.mwor")
+
+INST_PING = 0x01
+
+
+@dataclass(frozen=True)
+class MworSimConfig:
+    """Physics world, firmware tick (s), physics chunk per pacing step (s), record rate (Hz)."""
+
+    world: MecanumWorldConfig = field(default_factory=MecanumWorldConfig)
+    firmware_tick_s: float = 0.02
+    chunk_s: float = 0.004
+    record_rate_hz: float = 100.0
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    """Write JSON so a reader never sees half a file (tmp + rename)."""
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+class MworSimulator:
+    """World + device + pty; ``run()`` paces the physics in real time until ``stop()``."""
+
+    def __init__(self, config: MworSimConfig | None = None, record: Path | None = None) -> None:
+        self.config = config or MworSimConfig()
+        self.world = MecanumWorld(self.config.world)
+        self.device = SimulatedOpenCR(self.world, self.config.world.geometry)
+        self._lock = threading.RLock()
+        self.endpoint = PtySerialEndpoint(self.device.handle_bytes, lock=self._lock, name="opencr-pty")
+        self.recorder = TelemetryWriter(record) if record is not None else None
+        self._stop = threading.Event()
+        self.busy_s = 0.0
+        self.wall_s = 0.0
+
+    @property
+    def serial_path(self) -> str:
+        return self.endpoint.path
+
+    def start(self) -> None:
+        self.endpoint.start()
+        with self._lock:
+            self.device.tick(time.monotonic())
+
+    def check_answers(self, timeout: float = 2.0) -> None:
+        """PING the device through its own pty, as a host would; raises when it does not answer."""
+        ping = build_packet(200, INST_PING, b"")
+        with serial.Serial(self.serial_path, 1_000_000, timeout=timeout) as port:
+            port.reset_input_buffer()
+            port.write(ping)
+            reply = port.read(14)
+        if len(reply) < 14 or reply[7] != 0x55:
+            raise RuntimeError(f"the simulated OpenCR did not answer PING on {self.serial_path}: {reply!r}")
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self, duration: float | None = None) -> None:
+        """Step physics in real time; firmware ticks every ``firmware_tick_s``."""
+        cfg = self.config
+        t0 = time.monotonic()
+        next_deadline = t0
+        next_tick = t0
+        next_record = t0
+        record_period = 1.0 / cfg.record_rate_hz
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if duration is not None and now - t0 >= duration:
+                break
+            if now < next_deadline:
+                self._stop.wait(next_deadline - now)
+                continue
+            busy0 = time.perf_counter()
+            self.world.step(cfg.chunk_s)
+            next_deadline += cfg.chunk_s
+            if next_deadline < now - 0.1:  # fell far behind (machine overloaded): do not burst
+                next_deadline = now
+            if now >= next_tick:
+                with self._lock:
+                    self.device.tick(now)
+                    self._drain_device_record()
+                next_tick += cfg.firmware_tick_s
+            if self.recorder is not None and now >= next_record:
+                self._record_ground_truth()
+                next_record += record_period
+            self.busy_s += time.perf_counter() - busy0
+        self.wall_s = time.monotonic() - t0
+
+    def _record_ground_truth(self) -> None:
+        assert self.recorder is not None
+        pose = self.world.pose()
+        vx, vy, wz = self.world.body_velocity()
+        self.recorder.log("/sim/ground_truth", {
+            "sim_time": self.world.time, "x": pose.x, "y": pose.y, "theta": pose.theta,
+            "body_velocity": [vx, vy, wz],
+        })
+
+    def _drain_device_record(self) -> None:
+        """Move the device's record of commands received and goals applied into the MCAP."""
+        dev = self.device
+        offset = time.time() - time.monotonic()
+        while dev.command_log:
+            rec = dev.command_log.popleft()
+            if self.recorder is not None:
+                self.recorder.log("/sim/opencr/command", {"values": dict(rec.values)}, t=rec.time + offset)
+        while dev.goal_log:
+            goal = dev.goal_log.popleft()
+            if self.recorder is not None:
+                self.recorder.log("/sim/opencr/goal", {"wheel_goals": list(goal.wheel_goals),
+                                                       "reason": goal.reason}, t=goal.time + offset)
+
+    def figures(self) -> dict[str, float | int]:
+        """Real-time factor achieved, the headroom (sim s per compute s) and device counters."""
+        sim_time = self.world.time
+        dev = self.device
+        return {
+            "sim_time_s": round(sim_time, 3),
+            "real_time_factor": round(sim_time / self.wall_s, 4) if self.wall_s else 0.0,
+            "compute_real_time_factor": round(sim_time / self.busy_s, 2) if self.busy_s else 0.0,
+            "packets_ok": dev.packets_ok, "crc_errors": dev.crc_errors,
+            "garbage_bytes": dev.garbage_bytes, "access_errors": dev.access_errors,
+        }
+
+    def close(self) -> None:
+        self.endpoint.stop()
+        if self.recorder is not None:
+            self.recorder.log("/sim/summary", self.figures())
+            self.recorder.close()
+        self.world.close()
