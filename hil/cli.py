@@ -24,7 +24,7 @@ def _run(args: argparse.Namespace) -> int:
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, _interrupted)
-    spec = MworRunSpec(duration_s=args.duration, rate_hz=args.rate, trajectory=args.trajectory,
+    spec = MworRunSpec(duration_s=args.duration, rate_hz=args.rate, trajectory=args.trajectory, heading=args.heading,
                        name=f"mwor-{args.trajectory.replace('_', '-')}")
     print(f"HIL run → {out}")
     cell = run_cell(out / spec.name, spec)
@@ -55,4 +55,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--rate", type=float, default=50.0, metavar="HZ", help="daemon control rate (default 50)")
     run.add_argument("--trajectory", default="figure_eight",
                      choices=("figure_eight", "circle", "line", "rounded_square"))
+    run.add_argument("--heading", default="tangent", choices=("tangent", "fixed"),
+                     help="reference heading: along the path (default) or held at 0")
     run.set_defaults(func=_run)

@@ -35,6 +35,7 @@ class MworRunSpec:
 
     name: str = "mwor-figure-eight"
     trajectory: str = "figure_eight"
+    heading: str = "tangent"
     duration_s: float = 30.0
     start_delay_s: float = 1.0
     rate_hz: float = 50.0
@@ -181,7 +182,7 @@ def daemon_config(port: str, out_dir: Path, spec: MworRunSpec) -> MworConfig:
         opencr=replace(OpenCRLinkConfig(), port=port),
         control=replace(base.control, rate_hz=spec.rate_hz),
         trajectory=TrajectoryConfig(kind=spec.trajectory, duration=spec.duration_s,  # type: ignore[arg-type]
-                                    start_delay_s=spec.start_delay_s),
+                                    start_delay_s=spec.start_delay_s, heading=spec.heading),  # type: ignore[arg-type]
         output=OutputConfig(telemetry=out_dir / "daemon.mcap", health=out_dir / "health.json"),
     )
 

@@ -155,3 +155,54 @@ class MworSimulator:
             self.recorder.log("/sim/summary", self.figures())
             self.recorder.close()
         self.world.close()
+
+
+class LockstepMworSimulator:
+    """The same world, firmware and pty, stepped by a simulated clock instead of real time.
+
+    Register it on a ``SimClock`` (``onboard.runtime.clock``): every advance of the clock steps
+    the physics by exactly that interval and runs the firmware ticks that fall inside it, so an
+    in-process test of a daemon is deterministic in simulated time while the bytes still cross a
+    real pty through the unmodified driver.
+    """
+
+    def __init__(self, clock, config: MworSimConfig | None = None) -> None:  # clock: SimClock
+        self.config = config or MworSimConfig()
+        self.clock = clock
+        self.world = MecanumWorld(self.config.world)
+        self.device = SimulatedOpenCR(self.world, self.config.world.geometry)
+        self._lock = threading.RLock()
+        self.endpoint = PtySerialEndpoint(self.device.handle_bytes, lock=self._lock, clock=clock.now,
+                                          name="opencr-pty")
+        self._next_tick = clock.now()
+        self.trace: list[tuple[float, float, float, float]] = []  # (t, x, y, θ) at every firmware tick
+        clock.add_listener(self._advance)
+
+    @property
+    def serial_path(self) -> str:
+        return self.endpoint.path
+
+    def start(self) -> LockstepMworSimulator:
+        self.endpoint.start()
+        with self._lock:
+            self.device.tick(self.clock.now())
+        self._next_tick = self.clock.now() + self.config.firmware_tick_s
+        return self
+
+    def _advance(self, t_old: float, t_new: float) -> None:
+        t = t_old
+        while self._next_tick <= t_new:
+            self.world.step(self._next_tick - t)
+            t = self._next_tick
+            with self._lock:
+                self.device.tick(t)
+            pose = self.world.pose()
+            self.trace.append((t, pose.x, pose.y, pose.theta))
+            self._next_tick += self.config.firmware_tick_s
+        if t_new > t:
+            self.world.step(t_new - t)
+
+    def close(self) -> None:
+        self.clock.remove_listener(self._advance)
+        self.endpoint.stop()
+        self.world.close()

@@ -13,10 +13,12 @@ import os
 import random
 import select
 import struct
+import tempfile
 import threading
 import time
 import tty
 from collections.abc import Callable, Iterator
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -191,11 +193,44 @@ def _fake_endpoint() -> Iterator[str]:
         device.vanish()
 
 
+def _sim_endpoint() -> Iterator[str]:
+    """The simulated OpenCR in this process: pybullet world, firmware and pty, in real time."""
+    from sim_backends.mwor_sim import MworSimulator
+
+    sim = MworSimulator()
+    sim.start()
+    runner = threading.Thread(target=sim.run, name="mwor-sim", daemon=True)
+    runner.start()
+    try:
+        yield sim.serial_path
+    finally:
+        sim.stop()
+        runner.join(5.0)
+        sim.close()
+
+
+def _sim_process_endpoint() -> Iterator[str]:
+    """The simulator as its own process, started as deployed (``jetbridge sim mwor``)."""
+    from hil.mwor_run import jetbridge_command
+    from hil.process import ManagedProcess, wait_for_endpoints
+
+    with tempfile.TemporaryDirectory() as tmp:
+        endpoints = Path(tmp) / "endpoints.json"
+        proc = ManagedProcess("simulator", [*jetbridge_command(), "sim", "mwor", "--endpoints", str(endpoints)],
+                              Path(tmp) / "sim.log")
+        try:
+            yield wait_for_endpoints(endpoints, proc, 60.0)["opencr"]
+        finally:
+            assert proc.terminate(10.0) == 0, proc.log_tail()
+
+
 #: Backends for ``opencr_endpoint``: name → generator yielding a serial path of a healthy device.
-_BACKENDS: dict[str, Callable[[], Iterator[str]]] = {"fake": _fake_endpoint}
+_BACKENDS: dict[str, Callable[[], Iterator[str]]] = {
+    "fake": _fake_endpoint, "sim": _sim_endpoint, "sim-process": _sim_process_endpoint,
+}
 
 
-@pytest.fixture(params=sorted(_BACKENDS))
+@pytest.fixture(params=["fake", "sim", pytest.param("sim-process", marks=pytest.mark.hil)])
 def opencr_endpoint(request: pytest.FixtureRequest) -> Iterator[str]:
     yield from _BACKENDS[request.param]()
 
@@ -238,6 +273,31 @@ def test_control_cycle_and_stats(opencr_endpoint: str) -> None:
     assert stats["velocity"].count == 21 and stats["heartbeat"].count == 20
     assert 0 < stats["read_state"].p50_s <= stats["read_state"].p99_s < 0.05
     print(f"read_state round trip p50 {stats['read_state'].p50_s * 1e3:.3f} ms")
+
+
+@pytest.mark.parametrize("vx, vy, wz", [(0.25, -0.1, 0.5), (-0.01, -0.03, 0.0), (0.0, 0.0, -1.27)])
+def test_velocity_command_reads_back(opencr_endpoint: str, vx: float, vy: float, wz: float) -> None:
+    # (-0.01, -0.03) puts FF FF FD into the packet body: the write only lands if it was stuffed.
+    with OpenCRClient(opencr_endpoint) as client:
+        client.identify()
+        client.send_heartbeat()
+        client.set_body_velocity(vx, vy, wz)
+        goal = client.read_state().cmd_velocity
+        client.stop()
+        stopped = client.read_state().cmd_velocity
+    assert goal == pytest.approx((vx, vy, wz))
+    assert stopped == pytest.approx((0.0, 0.0, 0.0))
+
+
+def test_torque_and_heartbeat_read_back(opencr_endpoint: str) -> None:
+    with OpenCRClient(opencr_endpoint) as client:
+        client.identify()
+        client.set_torque(False)
+        assert client.read_state().torque_enabled is False
+        client.set_torque(True)
+        beat = client.send_heartbeat()
+        state = client.read_state()
+    assert state.torque_enabled is True and state.heartbeat == beat
 
 
 # --- decoding and commands (fake device) ------------------------------------------------------

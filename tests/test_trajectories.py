@@ -59,3 +59,16 @@ def test_make_trajectory_names_the_choices() -> None:
     assert isinstance(make_trajectory("line", speed=0.2), Line)
     with pytest.raises(ValueError, match="figure_eight"):
         make_trajectory("spiral")
+
+
+@pytest.mark.parametrize("traj", [FigureEight(heading="tangent"), Circle(heading="tangent"),
+                                  Line(direction=1.0, heading="tangent"), RoundedSquare(heading="tangent")],
+                         ids=lambda t: type(t).__name__)
+def test_tangent_heading_starts_along_theta0_without_a_step(traj) -> None:
+    # The heading at t = 0 and just after must agree (no step for the robot at rest at θ₀ = 0).
+    assert traj.at(0.0).pose[2] == pytest.approx(0.0)
+    assert traj.at(1e-3).pose[2] == pytest.approx(0.0, abs=1e-9)
+    assert traj.at(0.5).pose[2] == pytest.approx(0.0, abs=0.05)
+    # and the heading follows the velocity afterwards
+    ref = traj.at(5.0)
+    assert math.atan2(ref.velocity[1], ref.velocity[0]) == pytest.approx(ref.pose[2])

@@ -3,7 +3,8 @@
 Each trajectory gives, at time t (s), the desired pose [x_d, y_d, θ_d] (m, m, rad) and its
 derivative [ẋ_d, ẏ_d, θ̇_d] (m/s, m/s, rad/s) in the world frame. Paths start at the origin
 at t = 0 so the robot can start there. The heading either stays fixed (the Mecanum base is
-omnidirectional) or follows the path tangent.
+omnidirectional) or follows the path tangent; a tangent-heading path is turned so that it
+starts along the start heading θ₀.
 """
 
 from __future__ import annotations
@@ -35,13 +36,25 @@ class Trajectory(Protocol):
 
 def _with_heading(
     pos: tuple[float, float], vel: tuple[float, float], acc: tuple[float, float], heading: HeadingMode,
-    theta0: float,
+    theta0: float, start_direction: tuple[float, float],
 ) -> Reference:
+    """Attach the heading. ``fixed``: θ_d = theta0. ``tangent``: θ_d follows the velocity, and the
+    path is rotated about the origin so that its initial tangent (``start_direction``, the path's
+    derivative at s = 0) points along theta0: the robot starts facing along the path, with no
+    heading step at t = 0."""
     if heading == "fixed":
         return Reference(np.array([pos[0], pos[1], theta0]), np.array([vel[0], vel[1], 0.0]))
+    rot = theta0 - math.atan2(start_direction[1], start_direction[0])
+    c, s = math.cos(rot), math.sin(rot)
+    pos = (c * pos[0] - s * pos[1], s * pos[0] + c * pos[1])
+    vel = (c * vel[0] - s * vel[1], s * vel[0] + c * vel[1])
+    acc = (c * acc[0] - s * acc[1], s * acc[0] + c * acc[1])
     speed_sq = vel[0] ** 2 + vel[1] ** 2
-    theta = math.atan2(vel[1], vel[0]) if speed_sq > 1e-12 else theta0
-    omega = (vel[0] * acc[1] - vel[1] * acc[0]) / speed_sq if speed_sq > 1e-12 else 0.0
+    if speed_sq > 1e-300:
+        theta = math.atan2(vel[1], vel[0])
+        omega = (vel[0] * acc[1] - vel[1] * acc[0]) / speed_sq
+    else:
+        theta, omega = theta0, 0.0
     return Reference(np.array([pos[0], pos[1], theta]), np.array([vel[0], vel[1], omega]))
 
 
@@ -79,7 +92,7 @@ class Line:
         c, si = math.cos(self.direction), math.sin(self.direction)
         v = self.speed
         return _with_heading((v * s * c, v * s * si), (v * sd * c, v * sd * si),
-                             (v * sdd * c, v * sdd * si), self.heading, self.theta0)
+                             (v * sdd * c, v * sdd * si), self.heading, self.theta0, (c, si))
 
 
 @dataclass(frozen=True)
@@ -104,7 +117,7 @@ class Circle:
         adot, addot = w * sd, w * sdd
         vel = (dp_da[0] * adot, dp_da[1] * adot)
         acc = (d2p_da2[0] * adot**2 + dp_da[0] * addot, d2p_da2[1] * adot**2 + dp_da[1] * addot)
-        return _with_heading(pos, vel, acc, self.heading, self.theta0)
+        return _with_heading(pos, vel, acc, self.heading, self.theta0, (1.0, 0.0))
 
 
 @dataclass(frozen=True)
@@ -133,7 +146,7 @@ class FigureEight:
         d2 = (-a * math.sin(phi), -2.0 * b * math.sin(2 * phi))
         vel = (d1[0] * phid, d1[1] * phid)
         acc = (d2[0] * phid**2 + d1[0] * phidd, d2[1] * phid**2 + d1[1] * phidd)
-        return _with_heading(pos, vel, acc, self.heading, self.theta0)
+        return _with_heading(pos, vel, acc, self.heading, self.theta0, (a, b))
 
     def mean_speed(self, samples: int = 4000) -> float:
         """Mean speed over one period after the start ramp (m/s)."""
@@ -205,7 +218,7 @@ class RoundedSquare:
         ddot, dddot = v * sd, v * sdd
         vel = (tan[0] * ddot, tan[1] * ddot)
         acc = (curv[0] * ddot**2 + tan[0] * dddot, curv[1] * ddot**2 + tan[1] * dddot)
-        return _with_heading(pos, vel, acc, self.heading, self.theta0)
+        return _with_heading(pos, vel, acc, self.heading, self.theta0, (1.0, 0.0))
 
 
 TRAJECTORIES: dict[str, type] = {

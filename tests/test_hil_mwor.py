@@ -1,0 +1,138 @@
+"""The MWOR simulator and daemon as separate processes, exactly as deployed."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import stat
+import subprocess
+import time
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import psutil
+import pytest
+
+from hil.mwor_run import MworRunSpec, daemon_config, jetbridge_command
+from hil.process import ManagedProcess, wait_for_endpoints
+from onboard.daemons.mwor import TrajectoryConfig
+from onboard.runtime.config import dump_config
+from onboard.runtime.telemetry import read_telemetry
+
+pytestmark = pytest.mark.hil
+
+
+def _start_sim(tmp_path: Path, record: bool = False) -> tuple[ManagedProcess, dict]:
+    argv = [*jetbridge_command(), "sim", "mwor", "--endpoints", str(tmp_path / "endpoints.json")]
+    if record:
+        argv += ["--record", str(tmp_path / "sim.mcap")]
+    sim = ManagedProcess("simulator", argv, tmp_path / "sim.log")
+    return sim, wait_for_endpoints(tmp_path / "endpoints.json", sim, 60.0)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_sim_contract_endpoints_and_clean_exit(tmp_path: Path, sig: signal.Signals) -> None:
+    sim, endpoints = _start_sim(tmp_path)
+    path = endpoints["opencr"]
+    assert stat.S_ISCHR(os.stat(path).st_mode)
+    proc = psutil.Process(sim.pid)
+    os.kill(sim.pid, sig)
+    assert sim.wait(10.0) == 0, sim.log_tail()
+    assert not psutil.pid_exists(sim.pid) or proc.status() == psutil.STATUS_ZOMBIE
+    assert not os.path.exists(path) or not _pty_in_use(path)
+
+
+def _pty_in_use(path: str) -> bool:
+    for p in psutil.process_iter():
+        try:
+            if any(f.path == path for f in p.open_files()):
+                return True
+        except (psutil.Error, OSError):
+            continue
+    return False
+
+
+def _start_daemon(tmp_path: Path, port: str, trajectory: TrajectoryConfig) -> ManagedProcess:
+    spec = MworRunSpec(duration_s=trajectory.duration)
+    config = daemon_config(port, tmp_path, spec)
+    from dataclasses import replace
+
+    config_path = tmp_path / "mwor.toml"
+    config_path.write_text(dump_config(replace(config, trajectory=trajectory)))
+    return ManagedProcess("daemon", [*jetbridge_command(), "daemon", "mwor", "--config", str(config_path)],
+                          tmp_path / "daemon.log")
+
+
+def _wait_running(tmp_path: Path, daemon: ManagedProcess, timeout: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert daemon.alive(), daemon.log_tail()
+        try:
+            if json.loads((tmp_path / "health.json").read_text()).get("state") == "running":
+                return
+        except (OSError, json.JSONDecodeError):
+            pass
+        time.sleep(0.05)
+    raise AssertionError("daemon never reached 'running':\n" + daemon.log_tail())
+
+
+def test_killed_daemon_wheels_stop_within_heartbeat_timeout(tmp_path: Path) -> None:
+    sim, endpoints = _start_sim(tmp_path, record=True)
+    daemon = _start_daemon(tmp_path, endpoints["opencr"],
+                           TrajectoryConfig(kind="line", duration=20.0, start_delay_s=0.0, speed=0.2))
+    try:
+        _wait_running(tmp_path, daemon)
+        time.sleep(1.5)
+        os.kill(daemon.pid, signal.SIGKILL)  # no chance to stop the wheels itself
+        daemon.wait(5.0)
+        time.sleep(1.0)
+    finally:
+        daemon.terminate()
+        assert sim.terminate(10.0) == 0
+    records = list(read_telemetry(tmp_path / "sim.mcap"))
+    beats = [r.t for r in records if r.topic == "/sim/opencr/command" and "heartbeat" in r.payload["values"]]
+    goals = [r for r in records if r.topic == "/sim/opencr/goal"]
+    last_beat = beats[-1]
+    moving_before = [g for g in goals if g.t < last_beat and any(abs(w) > 0.1 for w in g.payload["wheel_goals"])]
+    assert moving_before, "the robot never moved"
+    stop = next(g for g in goals if g.t > last_beat and g.payload["reason"] == "heartbeat_stale")
+    assert stop.t - last_beat <= 0.5 + 0.02 + 0.005  # 500 ms rule + one 20 ms tick (+ timestamp slack)
+    assert all(all(w == 0.0 for w in g.payload["wheel_goals"]) for g in goals if g.t >= stop.t)
+
+
+def test_sigterm_stops_the_wheels_and_exits_zero(tmp_path: Path) -> None:
+    sim, endpoints = _start_sim(tmp_path, record=True)
+    daemon = _start_daemon(tmp_path, endpoints["opencr"],
+                           TrajectoryConfig(kind="line", duration=20.0, start_delay_s=0.0, speed=0.2))
+    try:
+        _wait_running(tmp_path, daemon)
+        time.sleep(1.0)
+        assert daemon.terminate(10.0) == 0, daemon.log_tail()
+    finally:
+        daemon.terminate()
+        assert sim.terminate(10.0) == 0
+    commands = [r.payload["values"] for r in read_telemetry(tmp_path / "sim.mcap")
+                if r.topic == "/sim/opencr/command" and "cmd_velocity_linear_x" in r.payload["values"]]
+    assert any(c["cmd_velocity_linear_x"] > 0 for c in commands)
+    assert commands[-1]["cmd_velocity_linear_x"] == 0 and commands[-1]["cmd_velocity_linear_y"] == 0
+    assert json.loads((tmp_path / "health.json").read_text())["state"] == "stopped"
+
+
+def test_short_hil_run_passes_and_writes_its_reports(tmp_path: Path) -> None:
+    out = tmp_path / "hil"
+    run = subprocess.run([*jetbridge_command(), "hil", "run", "--duration", "8", "--out", str(out)],
+                         capture_output=True, text=True, timeout=180)
+    assert run.returncode == 0, run.stdout + run.stderr
+    results = json.loads((out / "results.json").read_text())
+    assert results["passed"] is True
+    figures = results["cells"][0]["figures"]
+    assert figures["rms_position_error"]["value"] <= 0.02
+    assert figures["tracked_time"]["value"] >= 7.0
+    suite = ET.parse(out / "junit.xml").getroot()
+    assert suite.get("tests") == "1" and suite.get("failures") == "0" and suite.get("errors") == "0"
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == 2
+    assert (out / "mwor-figure-eight" / "path.png").stat().st_size > 10_000
+    assert not [p for p in psutil.Process().children(recursive=True) if p.is_running()
+                and p.status() != psutil.STATUS_ZOMBIE]

@@ -1,0 +1,130 @@
+"""The mwor daemon in-process, in simulated time, against the simulated OpenCR over a real pty."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.opencr import OpenCRClient
+from onboard.daemons.mwor import MworConfig, MworDaemon, OpenCRLinkConfig, TrajectoryConfig, main
+from onboard.runtime.clock import SimClock
+from onboard.runtime.health import HealthReporter
+from onboard.runtime.loop import FixedRateLoop
+from onboard.runtime.telemetry import TelemetryWriter, read_telemetry
+from sim_backends.mwor_sim import LockstepMworSimulator
+
+
+@pytest.fixture
+def lockstep() -> Iterator[tuple[SimClock, LockstepMworSimulator]]:
+    clock = SimClock()
+    sim = LockstepMworSimulator(clock).start()
+    try:
+        yield clock, sim
+    finally:
+        sim.close()
+
+
+def _daemon(clock: SimClock, sim: LockstepMworSimulator, trajectory: TrajectoryConfig,
+            tmp_path: Path | None = None, rate_hz: float = 50.0) -> MworDaemon:
+    config = MworConfig(opencr=OpenCRLinkConfig(port=sim.serial_path),
+                        trajectory=trajectory)
+    config = replace(config, control=replace(config.control, rate_hz=rate_hz))
+    client = OpenCRClient(sim.serial_path, clock=clock.now)
+    telemetry = TelemetryWriter(tmp_path / "daemon.mcap", clock=clock) if tmp_path else None
+    health = HealthReporter(tmp_path / "health.json", clock=clock) if tmp_path else None
+    return MworDaemon(config, client, clock, telemetry, health)
+
+
+def _errors(sim: LockstepMworSimulator, daemon: MworDaemon, t_start: float, duration: float) -> np.ndarray:
+    out = []
+    for t, x, y, _theta in sim.trace:
+        tt = t - t_start
+        if 0.0 <= tt <= duration:
+            ref = daemon.trajectory.at(tt)
+            out.append(math.hypot(x - ref.pose[0], y - ref.pose[1]))
+    return np.array(out)
+
+
+def test_pi_law_tracks_a_circle_in_simulated_time(lockstep, tmp_path: Path) -> None:
+    clock, sim = lockstep
+    traj = TrajectoryConfig(kind="circle", duration=12.0, start_delay_s=0.5, radius=0.6, heading="tangent")
+    daemon = _daemon(clock, sim, traj, tmp_path)
+    daemon.start()
+    t0 = clock.now() + 0.5
+    stats = FixedRateLoop(50.0, clock, daemon.step).run(duration=13.5)
+    daemon.shutdown()
+    daemon.telemetry.close()
+    errors = _errors(sim, daemon, t0, 12.0)
+    assert len(errors) > 500
+    rms = float(np.sqrt(np.mean(errors**2)))
+    print(f"circle r=0.6 m at 0.3 m/s, simulated time: RMS {rms * 100:.2f} cm, max {errors.max() * 100:.2f} cm")
+    assert rms < 0.02 and errors.max() < 0.05
+    assert stats.overruns == 0
+    # The robot actually went round: a quarter of the circle's extent at least.
+    xs = [p[1] for p in sim.trace]
+    assert max(xs) - min(xs) > 0.5
+    # Every command and state was logged; the last command is a stop.
+    topics = [r.topic for r in read_telemetry(tmp_path / "daemon.mcap")]
+    assert topics.count("/mwor/cmd") == topics.count("/mwor/state") > 600
+    assert sim.device.read_item("cmd_velocity_linear_x") == 0
+
+
+def test_tracks_on_a_slippery_floor(lockstep) -> None:
+    # With a third of the friction the wheels slip under load; the PI law still holds the line.
+    clock, sim = lockstep
+    sim.world.set_friction_scale(0.3)
+    traj = TrajectoryConfig(kind="line", duration=8.0, start_delay_s=0.2, speed=0.25)
+    daemon = _daemon(clock, sim, traj)
+    daemon.start()
+    t0 = clock.now() + 0.2
+    FixedRateLoop(50.0, clock, daemon.step).run(duration=8.2)
+    daemon.shutdown()
+    errors = _errors(sim, daemon, t0, 8.0)
+    assert np.mean(errors[-50:]) < 0.02
+
+
+def test_lost_board_stops_the_wheels_and_the_daemon_recovers(lockstep, tmp_path: Path) -> None:
+    clock, sim = lockstep
+    traj = TrajectoryConfig(kind="line", duration=30.0, start_delay_s=0.0, speed=0.2)
+    daemon = _daemon(clock, sim, traj, tmp_path)
+    daemon.start()
+    loop = FixedRateLoop(50.0, clock, daemon.step)
+    loop.run(duration=2.0)
+    assert daemon.link_up and np.any(sim.device.wheel_goals != 0.0)
+    sim.device.responsive = False  # the board hangs: answers nothing
+    t_hang = clock.now()
+    loop.run(duration=1.0)
+    assert not daemon.link_up and daemon.link_losses == 1
+    # The firmware's heartbeat rule stopped the wheels within 500 ms + one 20 ms tick.
+    stale = [g for g in sim.device.goal_log if g.reason == "heartbeat_stale"]
+    assert stale and stale[0].time - t_hang <= 0.52
+    assert np.all(sim.device.wheel_goals == 0.0)
+    assert '"fault"' in (tmp_path / "health.json").read_text()
+    sim.device.responsive = True
+    loop.run(duration=1.5)
+    assert daemon.link_up and daemon.failures == 0
+    assert np.any(sim.device.wheel_goals != 0.0)
+    daemon.shutdown()
+    daemon.telemetry.close()
+    events = [r.payload["event"] for r in read_telemetry(tmp_path / "daemon.mcap") if r.topic == "/mwor/event"]
+    assert events[:3] == ["started", "link_lost", "link_restored"] and events[-1] == "stopped"
+
+
+def test_bad_config_is_a_clear_error_naming_key_and_file(tmp_path: Path, capsys) -> None:
+    cfg = tmp_path / "mwor.toml"
+    cfg.write_text('[control]\nrate_hz = 500\n[trajectroy]\nkind = "circle"\n')
+    assert main(cfg, log_format="text") == 2
+    err = capsys.readouterr().err
+    assert "mwor.toml" in err and "control.rate_hz" in err and "trajectroy" in err and "trajectory" in err
+
+
+def test_unknown_trajectory_parameter_is_a_config_error(tmp_path: Path, capsys) -> None:
+    cfg = tmp_path / "mwor.toml"
+    cfg.write_text('[trajectory]\nkind = "circle"\nside = 2.0\n')
+    assert main(cfg, log_format="text") == 2
+    assert "side" in capsys.readouterr().err
