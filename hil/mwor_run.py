@@ -228,9 +228,16 @@ def run_cell(out_dir: Path, spec: MworRunSpec, progress=print) -> CellResult:
                           Figure("daemon_exit_code", daemon_code, "", 0, "<=", "0 = clean stop on SIGTERM"),
                           Figure("simulator_exit_code", sim_code, "", 0, "<=", "0 = clean stop on SIGTERM")]
         health = _read_json(out_dir / "health.json")
-        if "cpu_percent" in health:
-            result.figures.append(Figure("daemon_cpu", health["cpu_percent"], "% of one core",
-                                         description="daemon process CPU time / wall time"))
+        result.figures += [
+            Figure("daemon_cpu", health.get("cpu_percent"), "% of one core",
+                   description="daemon process CPU time / wall time, from the board identified to the stop"),
+            Figure("driver_cycle_p50", health.get("driver_cycle_p50_ms"), "ms",
+                   description="driver time per control cycle: READ of the block + velocity WRITE (+ heartbeat)"),
+            Figure("driver_cycle_p99", health.get("driver_cycle_p99_ms"), "ms",
+                   description="99th percentile of the same"),
+            Figure("link_losses", health.get("link_losses"), "", 0, "<=",
+                   description="times the daemon declared the OpenCR link lost"),
+        ]
         result.plots = plot(out_dir, series, spec)
     except (ProcessFailedError, OSError, KeyError, ValueError) as exc:
         result.error = f"{type(exc).__name__}: {exc}"

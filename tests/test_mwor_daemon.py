@@ -128,3 +128,12 @@ def test_unknown_trajectory_parameter_is_a_config_error(tmp_path: Path, capsys) 
     cfg.write_text('[trajectory]\nkind = "circle"\nside = 2.0\n')
     assert main(cfg, log_format="text") == 2
     assert "side" in capsys.readouterr().err
+
+
+def test_example_config_loads() -> None:
+    from onboard.runtime.config import load_config
+
+    path = Path(__file__).resolve().parents[1] / "docs" / "examples" / "mwor.toml"
+    config = load_config(path, MworConfig)
+    assert config.control.rate_hz == 100.0 and config.trajectory.heading == "tangent"
+    assert config.output.telemetry == path.parent / "mwor-telemetry.mcap"

@@ -19,6 +19,7 @@ import logging
 import math
 import signal
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -149,6 +150,7 @@ class MworDaemon:
         self._errors_sq_sum = 0.0
         self._errors_n = 0
         self._error_max = 0.0
+        self._io_times: deque[float] = deque(maxlen=10_000)  # read + command (+ heartbeat) per cycle (s)
         self._cpu0 = time.process_time()
         self._wall0 = time.monotonic()
 
@@ -160,12 +162,14 @@ class MworDaemon:
             self._try_reconnect(now)
             self._publish_health(now)
             return True
+        io_start = time.perf_counter()
         try:
             state = self.client.read_state()
         except OpenCRError as exc:
             self._read_failed(now, exc)
             self._publish_health(now)
             return True
+        io_read = time.perf_counter() - io_start
         self.failures = 0
         self.state_reads += 1
         if self._t_start is None:
@@ -173,12 +177,14 @@ class MworDaemon:
         yaw = yaw_from_quaternion(*state.imu.orientation_wxyz)
         pose = self.odometry.update(np.array([w.position for w in state.wheels]), yaw)
         keep_going, command = self._command(now, pose)
+        io_start = time.perf_counter()
         try:
             self.client.set_body_velocity(*command.body_velocity)
             self.commands_sent += 1
             if now - self._last_heartbeat >= self.config.opencr.heartbeat_period_s:
                 self.client.send_heartbeat()
                 self._last_heartbeat = now
+            self._io_times.append(io_read + time.perf_counter() - io_start)
         except OpenCRError as exc:
             self._read_failed(now, exc)
         self.last_command = command
@@ -271,6 +277,7 @@ class MworDaemon:
         self.client.set_torque(True)
         self.client.send_heartbeat()
         self._last_heartbeat = self.clock.now()
+        self._cpu0, self._wall0 = time.process_time(), time.monotonic()  # CPU use counts from here
         if self.telemetry is not None:
             self.telemetry.log("/mwor/event", {"event": "started", **asdict(identity)})
 
@@ -298,7 +305,10 @@ class MworDaemon:
 
     def summary(self) -> dict[str, float | int | str | None]:
         rms = math.sqrt(self._errors_sq_sum / self._errors_n) if self._errors_n else None
+        io_ms = np.percentile(np.array(self._io_times), [50, 99]) * 1e3 if self._io_times else [None, None]
         return {
+            "driver_cycle_p50_ms": None if io_ms[0] is None else round(float(io_ms[0]), 4),
+            "driver_cycle_p99_ms": None if io_ms[1] is None else round(float(io_ms[1]), 4),
             "state_reads": self.state_reads,
             "commands_sent": self.commands_sent,
             "link_losses": self.link_losses,
