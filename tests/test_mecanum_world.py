@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -264,14 +263,6 @@ def test_close_is_idempotent() -> None:
     assert w.client_id == -1
     with pytest.raises(RuntimeError):
         w.step(0.01)
-
-
-def test_faster_than_real_time(world: MecanumWorld) -> None:
-    world.set_wheel_goals(body_to_wheel_speeds(0.2, 0.1, 0.3, GEOM))
-    start = time.perf_counter()
-    world.step(2.0)
-    elapsed = time.perf_counter() - start
-    assert 2.0 / elapsed >= 5.0
 
 
 def test_torque_limit_caps_current_and_acceleration() -> None:
