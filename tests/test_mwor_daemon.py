@@ -34,7 +34,7 @@ def _daemon(clock: SimClock, sim: LockstepMworSimulator, trajectory: TrajectoryC
     config = MworConfig(opencr=OpenCRLinkConfig(port=sim.serial_path),
                         trajectory=trajectory)
     config = replace(config, control=replace(config.control, rate_hz=rate_hz))
-    client = OpenCRClient(sim.serial_path, clock=clock.now)
+    client = OpenCRClient(sim.serial_path, clock=clock.now, heartbeat_period_s=config.opencr.heartbeat_period_s)
     telemetry = TelemetryWriter(tmp_path / "daemon.mcap", clock=clock) if tmp_path else None
     health = HealthReporter(tmp_path / "health.json", clock=clock) if tmp_path else None
     return MworDaemon(config, client, clock, telemetry, health)
@@ -72,6 +72,9 @@ def test_pi_law_tracks_a_circle_in_simulated_time(lockstep, tmp_path: Path) -> N
     topics = [r.topic for r in read_telemetry(tmp_path / "daemon.mcap")]
     assert topics.count("/mwor/cmd") == topics.count("/mwor/state") > 600
     assert sim.device.read_item("cmd_velocity_linear_x") == 0
+    # Heartbeat writes every 100 ms (the 50 Hz loop sends one every fifth tick).
+    beats = [r.time for r in sim.device.command_log if "heartbeat" in r.values]
+    assert np.allclose(np.diff(beats), 0.1, atol=1e-6)
 
 
 def test_tracks_on_a_slippery_floor(lockstep) -> None:

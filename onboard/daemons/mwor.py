@@ -145,7 +145,6 @@ class MworDaemon:
         self.last_command: TrackingCommand | None = None
         self._t_start: float | None = None
         self._last_step: float | None = None
-        self._last_heartbeat = -math.inf
         self._last_reconnect = -math.inf
         self._errors_sq_sum = 0.0
         self._errors_n = 0
@@ -181,9 +180,7 @@ class MworDaemon:
         try:
             self.client.set_body_velocity(*command.body_velocity)
             self.commands_sent += 1
-            if now - self._last_heartbeat >= self.config.opencr.heartbeat_period_s:
-                self.client.send_heartbeat()
-                self._last_heartbeat = now
+            self.client.service(now)  # the heartbeat, on a fixed heartbeat_period_s grid
             self._io_times.append(io_read + time.perf_counter() - io_start)
         except OpenCRError as exc:
             self._read_failed(now, exc)
@@ -275,8 +272,7 @@ class MworDaemon:
                                              "firmware_version": identity.firmware_version})
         self.client.set_body_velocity(0.0, 0.0, 0.0)
         self.client.set_torque(True)
-        self.client.send_heartbeat()
-        self._last_heartbeat = self.clock.now()
+        self.client.send_heartbeat(self.clock.now())
         self._cpu0, self._wall0 = time.process_time(), time.monotonic()  # CPU use counts from here
         if self.telemetry is not None:
             self.telemetry.log("/mwor/event", {"event": "started", **asdict(identity)})
@@ -366,7 +362,8 @@ def run(config: MworConfig, clock: Clock | None = None) -> int:
     telemetry = TelemetryWriter(config.output.telemetry) if config.output.telemetry else None
     health = HealthReporter(config.output.health, period=config.output.health_period_s, clock=clock)
     client = OpenCRClient(config.opencr.port, baudrate=config.opencr.baudrate,
-                          response_timeout_s=config.opencr.response_timeout_s)
+                          response_timeout_s=config.opencr.response_timeout_s,
+                          heartbeat_period_s=config.opencr.heartbeat_period_s, clock=clock.now)
     daemon = MworDaemon(config, client, clock, telemetry, health)
     loop = FixedRateLoop(config.control.rate_hz, clock, daemon.step, name="mwor-control")
 
