@@ -26,7 +26,7 @@ def _run_mwor(args: argparse.Namespace) -> int:
 
     setup_logging(args.log_level, fmt=args.log_format)
     log = logging.getLogger("jetbridge.sim.mwor")
-    sim = MworSimulator(record=args.record)
+    sim = MworSimulator(record=args.record, link=args.link)
 
     def _on_signal(signum: int, _frame: FrameType | None) -> None:
         sim.stop()
@@ -63,6 +63,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                       help='write {"opencr": "<serial path>", ...} here once the device answers')
     mwor.add_argument("--record", type=Path, metavar="FILE.mcap",
                       help="record ground truth and the device's received commands and applied goals")
+    mwor.add_argument("--link", type=Path, metavar="PATH",
+                      help="also make PATH a symlink to the pty (a stable name, like /dev/serial/by-id/…); "
+                      "the endpoints file then names PATH")
     mwor.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until signalled)")
     mwor.add_argument("--log-format", choices=("json", "text"), default="json")
     mwor.add_argument("--log-level", default="INFO")

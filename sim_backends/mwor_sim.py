@@ -14,8 +14,10 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import serial
 
@@ -24,6 +26,9 @@ from sim_backends.mecanum_world import MecanumWorld, MecanumWorldConfig
 from sim_backends.opencr.device import SimulatedOpenCR
 from sim_backends.opencr.protocol2 import build_packet
 from sim_backends.opencr.pty_link import PtySerialEndpoint
+
+if TYPE_CHECKING:
+    from onboard.runtime.clock import SimClock
 
 log = logging.getLogger("jetbridge.sim.mwor")
 
@@ -47,28 +52,75 @@ def write_json_atomic(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
-class MworSimulator:
-    """World + device + pty; ``run()`` paces the physics in real time until ``stop()``."""
+class _MworRig:
+    """World + firmware + pty endpoint, shared by the real-time and the lock-step simulators.
 
-    def __init__(self, config: MworSimConfig | None = None, record: Path | None = None) -> None:
+    ``link``: a stable path (like udev's /dev/serial/by-id/…) kept pointing at the current pty, so
+    an unplugged and replugged board comes back under the same name, as on the robot.
+    """
+
+    def __init__(self, config: MworSimConfig | None, link: Path | None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.config = config or MworSimConfig()
         self.world = MecanumWorld(self.config.world)
         self.device = SimulatedOpenCR(self.world, self.config.world.geometry)
         self._lock = threading.RLock()
-        self.endpoint = PtySerialEndpoint(self.device.handle_bytes, lock=self._lock, name="opencr-pty")
+        self._clock = clock
+        self.link = link
+        self.endpoint = self._new_endpoint()
+
+    def _new_endpoint(self) -> PtySerialEndpoint:
+        endpoint = PtySerialEndpoint(self.device.handle_bytes, lock=self._lock, clock=self._clock,
+                                     name="opencr-pty")
+        if self.link is not None:
+            tmp = self.link.with_name(f".{self.link.name}.tmp{os.getpid()}")
+            tmp.unlink(missing_ok=True)
+            tmp.symlink_to(endpoint.path)
+            os.replace(tmp, self.link)
+        return endpoint
+
+    @property
+    def serial_path(self) -> str:
+        """What a host opens: the stable link when there is one, else the pty itself."""
+        return str(self.link) if self.link is not None else self.endpoint.path
+
+    def unplug(self) -> None:
+        """The USB cable comes out: the pty closes (the host's reads fail) and the link goes."""
+        self.endpoint.stop()
+        if self.link is not None:
+            self.link.unlink(missing_ok=True)
+
+    def replug(self) -> None:
+        """The cable goes back in: a new pty, the link pointing at it; the board kept its state."""
+        self.endpoint.stop()
+        self.endpoint = self._new_endpoint()
+        self.endpoint.start()
+
+    def _start_rig(self, now: float) -> None:
+        self.endpoint.start()
+        with self._lock:
+            self.device.tick(now)
+
+    def _close_rig(self) -> None:
+        self.endpoint.stop()
+        if self.link is not None and self.link.is_symlink():
+            self.link.unlink(missing_ok=True)
+        self.world.close()
+
+
+class MworSimulator(_MworRig):
+    """``run()`` paces the physics in real time until ``stop()``; the firmware ticks on this thread."""
+
+    def __init__(self, config: MworSimConfig | None = None, record: Path | None = None,
+                 link: Path | None = None) -> None:
+        super().__init__(config, link)
         self.recorder = TelemetryWriter(record) if record is not None else None
         self._stop = threading.Event()
         self.busy_s = 0.0
         self.wall_s = 0.0
 
-    @property
-    def serial_path(self) -> str:
-        return self.endpoint.path
-
     def start(self) -> None:
-        self.endpoint.start()
-        with self._lock:
-            self.device.tick(time.monotonic())
+        self._start_rig(time.monotonic())
 
     def check_answers(self, timeout: float = 2.0) -> None:
         """PING the device through its own pty, as a host would; raises when it does not answer."""
@@ -150,14 +202,13 @@ class MworSimulator:
         }
 
     def close(self) -> None:
-        self.endpoint.stop()
         if self.recorder is not None:
             self.recorder.log("/sim/summary", self.figures())
             self.recorder.close()
-        self.world.close()
+        self._close_rig()
 
 
-class LockstepMworSimulator:
+class LockstepMworSimulator(_MworRig):
     """The same world, firmware and pty, stepped by a simulated clock instead of real time.
 
     Register it on a ``SimClock`` (``onboard.runtime.clock``): every advance of the clock steps
@@ -166,26 +217,15 @@ class LockstepMworSimulator:
     real pty through the unmodified driver.
     """
 
-    def __init__(self, clock, config: MworSimConfig | None = None) -> None:  # clock: SimClock
-        self.config = config or MworSimConfig()
+    def __init__(self, clock: SimClock, config: MworSimConfig | None = None, link: Path | None = None) -> None:
+        super().__init__(config, link, clock=clock.now)
         self.clock = clock
-        self.world = MecanumWorld(self.config.world)
-        self.device = SimulatedOpenCR(self.world, self.config.world.geometry)
-        self._lock = threading.RLock()
-        self.endpoint = PtySerialEndpoint(self.device.handle_bytes, lock=self._lock, clock=clock.now,
-                                          name="opencr-pty")
         self._next_tick = clock.now()
         self.trace: list[tuple[float, float, float, float]] = []  # (t, x, y, θ) at every firmware tick
         clock.add_listener(self._advance)
 
-    @property
-    def serial_path(self) -> str:
-        return self.endpoint.path
-
     def start(self) -> LockstepMworSimulator:
-        self.endpoint.start()
-        with self._lock:
-            self.device.tick(self.clock.now())
+        self._start_rig(self.clock.now())
         self._next_tick = self.clock.now() + self.config.firmware_tick_s
         return self
 
@@ -204,5 +244,4 @@ class LockstepMworSimulator:
 
     def close(self) -> None:
         self.clock.remove_listener(self._advance)
-        self.endpoint.stop()
-        self.world.close()
+        self._close_rig()

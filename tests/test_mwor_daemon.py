@@ -118,6 +118,32 @@ def test_lost_board_stops_the_wheels_and_the_daemon_recovers(lockstep, tmp_path:
     assert events[:3] == ["started", "link_lost", "link_restored"] and events[-1] == "stopped"
 
 
+def test_unplugged_board_is_reported_and_reopened_under_its_stable_name(tmp_path: Path) -> None:
+    clock = SimClock()
+    sim = LockstepMworSimulator(clock, link=tmp_path / "ttyOpenCR").start()
+    try:
+        traj = TrajectoryConfig(kind="line", duration=30.0, start_delay_s=0.0, speed=0.2)
+        daemon = _daemon(clock, sim, traj, tmp_path)
+        assert daemon.config.opencr.port == str(tmp_path / "ttyOpenCR")
+        daemon.start()
+        loop = FixedRateLoop(50.0, clock, daemon.step)
+        loop.run(duration=1.0)
+        assert daemon.link_up and np.any(sim.device.wheel_goals != 0.0)
+        sim.unplug()
+        loop.run(duration=1.0)
+        assert not daemon.link_up and "PortLostError" in (daemon.last_error or "")
+        assert np.all(sim.device.wheel_goals == 0.0)  # heartbeat rule, the firmware kept running
+        sim.replug()
+        loop.run(duration=1.5)
+        assert daemon.link_up and np.any(sim.device.wheel_goals != 0.0)
+        daemon.shutdown()
+        daemon.telemetry.close()
+    finally:
+        sim.close()
+    events = [r.payload["event"] for r in read_telemetry(tmp_path / "daemon.mcap") if r.topic == "/mwor/event"]
+    assert events == ["started", "link_lost", "link_restored", "stopped"]
+
+
 def test_bad_config_is_a_clear_error_naming_key_and_file(tmp_path: Path, capsys) -> None:
     cfg = tmp_path / "mwor.toml"
     cfg.write_text('[control]\nrate_hz = 500\n[trajectroy]\nkind = "circle"\n')

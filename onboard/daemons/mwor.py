@@ -177,15 +177,16 @@ class MworDaemon:
         pose = self.odometry.update(np.array([w.position for w in state.wheels]), yaw)
         keep_going, command = self._command(now, pose)
         io_start = time.perf_counter()
+        beat: int | None = None
         try:
             self.client.set_body_velocity(*command.body_velocity)
             self.commands_sent += 1
-            self.client.service(now)  # the heartbeat, on a fixed heartbeat_period_s grid
+            beat = self.client.heartbeat_value if self.client.service(now) else None  # fixed 100 ms grid
             self._io_times.append(io_read + time.perf_counter() - io_start)
         except OpenCRError as exc:
             self._read_failed(now, exc)
         self.last_command = command
-        self._log(now, state, pose, command)
+        self._log(now, state, pose, command, beat)
         self._publish_health(now)
         return keep_going
 
@@ -314,7 +315,8 @@ class MworDaemon:
             "last_error": self.last_error,
         }
 
-    def _log(self, now: float, state: OpenCRState, pose: np.ndarray, command: TrackingCommand) -> None:
+    def _log(self, now: float, state: OpenCRState, pose: np.ndarray, command: TrackingCommand,
+             heartbeat: int | None) -> None:
         if self.telemetry is None:
             return
         wall = self.clock.wall()
@@ -339,6 +341,7 @@ class MworDaemon:
             "wheel_speeds": command.wheel_speeds,
             "error": command.error,
             "saturation_scale": command.saturation_scale,
+            "heartbeat": heartbeat,
         }, t=wall)
 
     def _publish_health(self, now: float) -> None:
