@@ -208,6 +208,7 @@ def run_cell(out_dir: Path, spec: MworRunSpec, progress=print) -> CellResult:
         run_for = spec.start_delay_s + spec.duration_s + 1.5
         deadline = time.monotonic() + run_for + 10.0  # startup allowance
         started = None
+        next_report = 5.0
         while time.monotonic() < deadline:
             for proc in (sim, daemon):
                 if not proc.alive():
@@ -216,8 +217,16 @@ def run_cell(out_dir: Path, spec: MworRunSpec, progress=print) -> CellResult:
             if started is None and health.get("state") == "running":
                 started = time.monotonic()
                 progress(f"[{spec.name}] daemon tracking {spec.trajectory} for {spec.duration_s:.0f} s")
-            if started is not None and time.monotonic() - started >= run_for:
-                break
+            if started is not None:
+                elapsed = time.monotonic() - started
+                if elapsed >= run_for:
+                    break
+                if elapsed >= next_report:
+                    err = health.get("tracking_error_m")
+                    err_text = "n/a" if err is None else f"{err * 100:.2f} cm"
+                    progress(f"[{spec.name}] {elapsed:4.0f}/{run_for:.0f} s  link {health.get('link', '?')}  "
+                             f"tracking error (daemon's estimate) {err_text}  cpu {health.get('cpu_percent', '?')} %")
+                    next_report += 5.0
             time.sleep(0.2)
         else:
             raise ProcessFailedError("the daemon never reported state 'running':\n" + daemon.log_tail())

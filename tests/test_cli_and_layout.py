@@ -1,0 +1,54 @@
+"""The `jetbridge` command's help on every level, and the house rules of the layout."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from hil.mwor_run import jetbridge_command
+from onboard.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("argv", [[], ["daemon"], ["daemon", "mwor"], ["sim"], ["sim", "mwor"], ["hil"],
+                                  ["hil", "run"]])
+def test_help_on_every_level(argv: list[str], capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main([*argv, "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: jetbridge") and len(out) > 200
+
+
+def test_missing_subcommand_is_an_error_with_usage(capsys) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["daemon"])
+    assert exc.value.code == 2 and "NAME" in capsys.readouterr().err
+
+
+def test_installed_console_script_runs() -> None:
+    run = subprocess.run([*jetbridge_command(), "--help"], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0 and "hil" in run.stdout and "sim" in run.stdout
+
+
+def _imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text(), filename=str(path))
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(alias.name.split(".")[0] for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+@pytest.mark.parametrize("package", ["onboard", "drivers"])
+def test_onboard_and_drivers_never_import_sim_hil_or_torch(package: str) -> None:
+    forbidden = {"sim_backends", "hil", "torch", "pybullet"}
+    offenders = {str(p.relative_to(ROOT)): sorted(_imports(p) & forbidden)
+                 for p in (ROOT / package).rglob("*.py") if _imports(p) & forbidden}
+    assert offenders == {}
