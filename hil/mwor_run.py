@@ -189,6 +189,7 @@ def daemon_config(port: str, out_dir: Path, spec: MworRunSpec) -> MworConfig:
 
 def run_cell(out_dir: Path, spec: MworRunSpec, progress=print) -> CellResult:
     """Run one tracking cell in ``out_dir``; never leaves a process behind."""
+    out_dir = out_dir.absolute()  # the daemon resolves relative paths against its config's folder
     out_dir.mkdir(parents=True, exist_ok=True)
     result = CellResult(name=spec.name, robot="mwor", scenario=f"track-{spec.trajectory}")
     t0 = time.monotonic()
