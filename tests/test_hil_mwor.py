@@ -141,3 +141,15 @@ def test_short_hil_run_passes_and_writes_its_reports(tmp_path: Path) -> None:
     assert (out / "mwor-figure-eight" / "path.png").stat().st_size > 10_000
     assert not [p for p in psutil.Process().children(recursive=True) if p.is_running()
                 and p.status() != psutil.STATUS_ZOMBIE]
+
+
+@pytest.mark.slow
+def test_full_figure_eight_at_100_hz_meets_the_bar(tmp_path: Path) -> None:
+    """The 30 s run of docs/benchmarks.md: RMS ≤ 2 cm at 0.3 m/s mean speed, 100 Hz control
+    (its timing figures are reported in results.json, not judged here)."""
+    run = subprocess.run([*jetbridge_command(), "hil", "run", "--duration", "30", "--rate", "100",
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    figures = json.loads((tmp_path / "results.json").read_text())["cells"][0]["figures"]
+    assert figures["rms_position_error"]["value"] <= 0.02
+    assert figures["tracked_time"]["value"] >= 29.0
