@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -142,6 +143,23 @@ def test_unplugged_board_is_reported_and_reopened_under_its_stable_name(tmp_path
         sim.close()
     events = [r.payload["event"] for r in read_telemetry(tmp_path / "daemon.mcap") if r.topic == "/mwor/event"]
     assert events == ["started", "link_lost", "link_restored", "stopped"]
+
+
+def test_implausible_state_stops_the_wheels_without_a_crash(lockstep) -> None:
+    clock, sim = lockstep
+    daemon = _daemon(clock, sim, TrajectoryConfig(kind="line", duration=30.0, start_delay_s=0.0, speed=0.2))
+    daemon.start()
+    loop = FixedRateLoop(50.0, clock, daemon.step)
+    loop.run(duration=1.0)
+    assert sim.device.read_item("cmd_velocity_linear_x") > 0
+    # A NaN orientation that passes the CRC (the board's IMU failed).
+    sim.device.memory[96:100] = struct.pack("<f", math.nan)
+    assert daemon.step() is True
+    assert daemon.failures == 1 and "finite" in (daemon.last_error or "")
+    assert sim.device.read_item("cmd_velocity_linear_x") == 0  # stopped, not a wrong command
+    loop.run(duration=0.5)  # the next firmware tick refreshed the IMU: tracking goes on
+    assert daemon.failures == 0 and daemon.link_up and sim.device.read_item("cmd_velocity_linear_x") > 0
+    daemon.shutdown()
 
 
 def test_bad_config_is_a_clear_error_naming_key_and_file(tmp_path: Path, capsys) -> None:

@@ -173,9 +173,14 @@ class MworDaemon:
         self.state_reads += 1
         if self._t_start is None:
             self._t_start = now + self.config.trajectory.start_delay_s
-        yaw = yaw_from_quaternion(*state.imu.orientation_wxyz)
-        pose = self.odometry.update(np.array([w.position for w in state.wheels]), yaw)
-        keep_going, command = self._command(now, pose)
+        try:  # a reading that passed the CRC can still be implausible (NaN from a faulty IMU)
+            yaw = yaw_from_quaternion(*state.imu.orientation_wxyz)
+            pose = self.odometry.update(np.array([w.position for w in state.wheels]), yaw)
+            keep_going, command = self._command(now, pose)
+        except ValueError as exc:
+            self._read_failed(now, exc)
+            self._publish_health(now)
+            return True
         io_start = time.perf_counter()
         beat: int | None = None
         try:
@@ -214,7 +219,8 @@ class MworDaemon:
         return self.config.safety.when_done != "exit", zero
 
     # --- link loss and recovery ------------------------------------------------------------
-    def _read_failed(self, now: float, exc: OpenCRError) -> None:
+    def _read_failed(self, now: float, exc: Exception) -> None:
+        """A transaction failed or the state read was unusable: stop the wheels, count it."""
         self.failures += 1
         self.last_error = f"{type(exc).__name__}: {exc}"
         log.warning("OpenCR transaction failed", extra={"error": self.last_error, "consecutive": self.failures})
