@@ -368,7 +368,14 @@ class MworDaemon:
 def run(config: MworConfig, clock: Clock | None = None) -> int:
     """Run the daemon until SIGINT/SIGTERM (or the mission's end with ``when_done = "exit"``)."""
     clock = clock or WallClock()
-    telemetry = TelemetryWriter(config.output.telemetry) if config.output.telemetry else None
+    try:
+        for path in (config.output.telemetry, config.output.health):
+            if path is not None:
+                path.parent.mkdir(parents=True, exist_ok=True)
+        telemetry = TelemetryWriter(config.output.telemetry) if config.output.telemetry else None
+    except OSError as exc:
+        log.error("cannot write the daemon's outputs", extra={"error": str(exc)})
+        return 2
     health = HealthReporter(config.output.health, period=config.output.health_period_s, clock=clock)
     client = OpenCRClient(config.opencr.port, baudrate=config.opencr.baudrate,
                           response_timeout_s=config.opencr.response_timeout_s,
