@@ -353,8 +353,16 @@ class MworDaemon:
     def _publish_health(self, now: float) -> None:
         if self.health is None:
             return
+        t = None if self._t_start is None else now - self._t_start
+        if t is None or t < 0.0:
+            phase = "holding the start"
+        elif t <= self.config.trajectory.duration:
+            phase = f"tracking {self.config.trajectory.kind} {t:.1f}/{self.config.trajectory.duration:g} s"
+        else:
+            phase = f"done ({self.config.safety.when_done})"
         self.health.update(
             state="running" if self.link_up else "fault",
+            phase=phase,
             link="up" if self.link_up else "lost",
             last_error=self.last_error,
             tracking_error_m=None if self.last_command is None else float(np.hypot(*self.last_command.error[:2])),
