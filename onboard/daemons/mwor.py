@@ -302,9 +302,10 @@ class MworDaemon:
         self.client.close()
 
     # --- reporting ---------------------------------------------------------------------------
-    def cpu_percent(self) -> float:
+    def cpu_percent(self) -> float | None:
+        """Process CPU time / wall time since the board was identified (%); None in the first second."""
         wall = time.monotonic() - self._wall0
-        return 100.0 * (time.process_time() - self._cpu0) / wall if wall > 0 else 0.0
+        return round(100.0 * (time.process_time() - self._cpu0) / wall, 2) if wall >= 1.0 else None
 
     def summary(self) -> dict[str, float | int | str | None]:
         rms = math.sqrt(self._errors_sq_sum / self._errors_n) if self._errors_n else None
@@ -317,7 +318,7 @@ class MworDaemon:
             "link_losses": self.link_losses,
             "estimated_rms_error_m": rms,
             "estimated_max_error_m": self._error_max if self._errors_n else None,
-            "cpu_percent": round(self.cpu_percent(), 2),
+            "cpu_percent": self.cpu_percent(),
             "last_error": self.last_error,
         }
 
@@ -366,7 +367,7 @@ class MworDaemon:
             link="up" if self.link_up else "lost",
             last_error=self.last_error,
             tracking_error_m=None if self.last_command is None else float(np.hypot(*self.last_command.error[:2])),
-            cpu_percent=round(self.cpu_percent(), 2),
+            cpu_percent=self.cpu_percent(),
         )
         line = self.health.maybe_publish()
         if line:
