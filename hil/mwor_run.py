@@ -68,13 +68,20 @@ def _series(records: list, keys: list[str]) -> _Series:
     return _Series(t, values.reshape(len(records), -1))
 
 
+def _by_topic(path: Path) -> dict[str, list]:
+    """Every record of a telemetry file, grouped by topic (one pass over the file)."""
+    out: dict[str, list] = {}
+    for record in read_telemetry(path):
+        out.setdefault(record.topic, []).append(record)
+    return out
+
+
 def judge(out_dir: Path, spec: MworRunSpec) -> tuple[list[Figure], dict[str, np.ndarray]]:
     """Figures of one run from ``sim.mcap`` (ground truth) and ``daemon.mcap`` (reference)."""
-    truth = [r for r in read_telemetry(out_dir / "sim.mcap") if r.topic == "/sim/ground_truth"]
-    cmds = [r for r in read_telemetry(out_dir / "daemon.mcap") if r.topic == "/mwor/cmd"]
-    states = [r for r in read_telemetry(out_dir / "daemon.mcap") if r.topic == "/mwor/state"]
-    summary = [r.payload for r in read_telemetry(out_dir / "sim.mcap") if r.topic == "/sim/summary"]
-    loop = [r.payload for r in read_telemetry(out_dir / "daemon.mcap") if r.topic == "/mwor/loop"]
+    sim_log, daemon_log = _by_topic(out_dir / "sim.mcap"), _by_topic(out_dir / "daemon.mcap")
+    truth, summary = sim_log.get("/sim/ground_truth", []), sim_log.get("/sim/summary", [])
+    cmds, states = daemon_log.get("/mwor/cmd", []), daemon_log.get("/mwor/state", [])
+    loop = daemon_log.get("/mwor/loop", [])
     if not truth or not cmds:
         raise ProcessFailedError(f"no data to judge: {len(truth)} ground-truth and {len(cmds)} command records")
     gt = _series(truth, ["x", "y", "theta"])
@@ -96,8 +103,8 @@ def judge(out_dir: Path, spec: MworRunSpec) -> tuple[list[Figure], dict[str, np.
         ey = np.interp(est.t, gt.t, gt.values[:, 1])
         est_err = float(np.max(np.hypot(est.values[:, 0] - ex, est.values[:, 1] - ey)))
     periods = np.diff(np.array([r.t for r in cmds]))
-    sim = summary[-1] if summary else {}
-    loop_stats = loop[-1] if loop else {}
+    sim = summary[-1].payload if summary else {}
+    loop_stats = loop[-1].payload if loop else {}
     figures = [
         Figure("rms_position_error", float(np.sqrt(np.mean(pos_err**2))), "m", spec.rms_limit_m,
                description="RMS distance of the true position (simulator) from the reference"),

@@ -144,6 +144,7 @@ class MworDaemon:
         self.last_error: str | None = None
         self.last_command: TrackingCommand | None = None
         self._t_start: float | None = None
+        self._reference = Reference(np.zeros(3), np.zeros(3))
         self._last_step: float | None = None
         self._last_reconnect = -math.inf
         self._errors_sq_sum = 0.0
@@ -196,23 +197,24 @@ class MworDaemon:
         return keep_going
 
     def _command(self, now: float, pose: np.ndarray) -> tuple[bool, TrackingCommand]:
+        """The command for this tick; the reference it tracked is kept in ``self._reference``."""
         assert self._t_start is not None
         t = now - self._t_start
         dt = 0.0 if self._last_step is None else now - self._last_step
         self._last_step = now
         duration = self.config.trajectory.duration
         if t < 0.0:
-            ref = self.trajectory.at(0.0)
-            return True, self.controller.update(pose, Reference(ref.pose, np.zeros(3)), 0.0)
+            self._reference = Reference(self.trajectory.at(0.0).pose, np.zeros(3))
+            return True, self.controller.update(pose, self._reference, 0.0)
         if t <= duration:
-            ref = self.trajectory.at(t)
+            ref = self._reference = self.trajectory.at(t)
             command = self.controller.update(pose, ref, dt)
             self._errors_sq_sum += float(command.error[0] ** 2 + command.error[1] ** 2)
             self._errors_n += 1
             self._error_max = max(self._error_max, float(np.hypot(*command.error[:2])))
             return True, command
-        end = self.trajectory.at(duration)
-        hold = self.controller.update(pose, Reference(end.pose, np.zeros(3)), dt)
+        self._reference = Reference(self.trajectory.at(duration).pose, np.zeros(3))
+        hold = self.controller.update(pose, self._reference, dt)
         if self.config.safety.when_done == "hold":
             return True, hold
         zero = TrackingCommand(np.zeros(4), np.zeros(3), np.zeros(3), hold.error, hold.integral, 1.0)
@@ -339,7 +341,7 @@ class MworDaemon:
             "pose": pose,
         }, t=wall)
         t_traj = now - self._t_start if self._t_start is not None else 0.0
-        ref = self.trajectory.at(min(max(t_traj, 0.0), self.config.trajectory.duration))
+        ref = self._reference
         self.telemetry.log("/mwor/cmd", {
             "t_trajectory": t_traj,
             "reference_pose": ref.pose,
