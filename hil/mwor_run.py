@@ -12,17 +12,23 @@
 
 from __future__ import annotations
 
-import json
 import math
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from hil.process import ManagedProcess, ProcessFailedError, wait_for_endpoints
+from hil.process import (
+    ManagedProcess,
+    ProcessFailedError,
+    check_alive,
+    read_json,
+    wait_for_endpoints,
+    wait_for_health_state,
+)
 from hil.report import CellResult, Figure
 from onboard.daemons.mwor import MworConfig, OpenCRLinkConfig, OutputConfig, TrajectoryConfig
 from onboard.runtime.config import dump_config
@@ -182,8 +188,6 @@ def plot(out_dir: Path, series: dict[str, np.ndarray], spec: MworRunSpec) -> lis
 
 def daemon_config(port: str, out_dir: Path, spec: MworRunSpec) -> MworConfig:
     base = MworConfig()
-    from dataclasses import replace
-
     return replace(
         base,
         opencr=replace(OpenCRLinkConfig(), port=port),
@@ -213,38 +217,29 @@ def run_cell(out_dir: Path, spec: MworRunSpec, progress=print) -> CellResult:
         config_path.write_text(dump_config(daemon_config(endpoints["opencr"], out_dir, spec)))
         daemon = ManagedProcess("daemon", [*cmd, "daemon", "mwor", "--config", str(config_path)],
                                 out_dir / "daemon.log")
+        health_path = out_dir / "health.json"
+        wait_for_health_state(health_path, "running", (sim, daemon), spec.startup_timeout_s)
+        progress(f"[{spec.name}] daemon tracking {spec.trajectory} for {spec.duration_s:.0f} s")
+        started = time.monotonic()
         run_for = spec.start_delay_s + spec.duration_s + 1.5
-        deadline = time.monotonic() + run_for + 10.0  # startup allowance
-        started = None
         next_report = 5.0
-        while time.monotonic() < deadline:
-            for proc in (sim, daemon):
-                if not proc.alive():
-                    raise ProcessFailedError(f"{proc.name} exited early with {proc.returncode()}:\n{proc.log_tail()}")
-            health = _read_json(out_dir / "health.json")
-            if started is None and health.get("state") == "running":
-                started = time.monotonic()
-                progress(f"[{spec.name}] daemon tracking {spec.trajectory} for {spec.duration_s:.0f} s")
-            if started is not None:
-                elapsed = time.monotonic() - started
-                if elapsed >= run_for:
-                    break
-                if elapsed >= next_report:
-                    err = health.get("tracking_error_m")
-                    err_text = "n/a" if err is None else f"{err * 100:.2f} cm"
-                    progress(f"[{spec.name}] {elapsed:4.0f}/{run_for:.0f} s  link {health.get('link', '?')}  "
-                             f"tracking error (daemon's estimate) {err_text}  cpu {health.get('cpu_percent', '?')} %")
-                    next_report += 5.0
+        while (elapsed := time.monotonic() - started) < run_for:
+            check_alive(sim, daemon)
+            if elapsed >= next_report:
+                health = read_json(health_path)
+                err = health.get("tracking_error_m")
+                err_text = "n/a" if err is None else f"{err * 100:.2f} cm"
+                progress(f"[{spec.name}] {elapsed:4.0f}/{run_for:.0f} s  link {health.get('link', '?')}  "
+                         f"tracking error (daemon's estimate) {err_text}  cpu {health.get('cpu_percent', '?')} %")
+                next_report += 5.0
             time.sleep(0.2)
-        else:
-            raise ProcessFailedError("the daemon never reported state 'running':\n" + daemon.log_tail())
         daemon_code = daemon.terminate(10.0)
         sim_code = sim.terminate(10.0)
         figures, series = judge(out_dir, spec)
         result.figures = [*figures,
                           Figure("daemon_exit_code", daemon_code, "", 0, "<=", "0 = clean stop on SIGTERM"),
                           Figure("simulator_exit_code", sim_code, "", 0, "<=", "0 = clean stop on SIGTERM")]
-        health = _read_json(out_dir / "health.json")
+        health = read_json(health_path)
         result.figures += [
             Figure("daemon_cpu", health.get("cpu_percent"), "% of one core",
                    description="daemon process CPU time / wall time, from the board identified to the stop"),
@@ -267,10 +262,3 @@ def run_cell(out_dir: Path, spec: MworRunSpec, progress=print) -> CellResult:
                 result.logs[f"{proc.name} log (tail)"] = proc.log_tail(15)
         result.duration_s = time.monotonic() - t0
     return result
-
-
-def _read_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return {}

@@ -108,3 +108,35 @@ def wait_for_endpoints(path: Path, proc: ManagedProcess, timeout: float) -> dict
                 pass  # being written
         time.sleep(0.05)
     raise ProcessFailedError(f"{proc.name} wrote no endpoints within {timeout:.0f} s:\n{proc.log_tail()}")
+
+
+def read_json(path: Path) -> dict:
+    """The JSON object in ``path``, or {} while it is absent or being replaced."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def check_alive(*procs: ManagedProcess) -> None:
+    """Raise ProcessFailedError naming the first of ``procs`` that has exited."""
+    for proc in procs:
+        if not proc.alive():
+            raise ProcessFailedError(f"{proc.name} exited early with {proc.returncode()}:\n{proc.log_tail()}")
+
+
+def wait_for_health_state(health_path: Path, state: str, procs: Sequence[ManagedProcess], timeout: float) -> dict:
+    """Wait until a daemon's health file reports ``state``; returns the health document.
+
+    Raises ProcessFailedError when one of ``procs`` exits first or ``timeout`` (s) passes.
+    """
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        check_alive(*procs)
+        health = read_json(health_path)
+        if health.get("state") == state:
+            return health
+        time.sleep(0.05)
+    raise ProcessFailedError(f"{health_path.name} never reported state {state!r} within {timeout:.0f} s:\n"
+                             + "\n".join(p.log_tail() for p in procs))
+

@@ -60,7 +60,8 @@ def _load_plugins(subparsers: argparse._SubParsersAction) -> list[str]:
     return problems
 
 
-def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
+def build_parser() -> argparse.ArgumentParser:
+    """The dispatcher with every installed subcommand; unavailable ones are named in the epilog."""
     parser = argparse.ArgumentParser(
         prog="jetbridge",
         description="Onboard software of the jetbridge robots (Mecanum base, quadrotor, spherical "
@@ -72,11 +73,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str]]:
         register_daemon(subparsers)
     if problems:
         parser.epilog = "unavailable in this install: " + "; ".join(problems)
-    return parser, problems
+    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser, _problems = build_parser()
+    parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

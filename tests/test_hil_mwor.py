@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import stat
 import subprocess
 import time
+from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
@@ -15,7 +18,7 @@ import psutil
 import pytest
 
 from hil.mwor_run import MworRunSpec, daemon_config, jetbridge_command
-from hil.process import ManagedProcess, wait_for_endpoints
+from hil.process import ManagedProcess, read_json, wait_for_endpoints, wait_for_health_state
 from onboard.daemons.mwor import TrajectoryConfig
 from onboard.runtime.config import dump_config
 from onboard.runtime.telemetry import read_telemetry
@@ -56,40 +59,33 @@ def _pty_in_use(path: str) -> bool:
 def _start_daemon(tmp_path: Path, port: str, trajectory: TrajectoryConfig) -> ManagedProcess:
     spec = MworRunSpec(duration_s=trajectory.duration)
     config = daemon_config(port, tmp_path, spec)
-    from dataclasses import replace
-
     config_path = tmp_path / "mwor.toml"
     config_path.write_text(dump_config(replace(config, trajectory=trajectory)))
     return ManagedProcess("daemon", [*jetbridge_command(), "daemon", "mwor", "--config", str(config_path)],
                           tmp_path / "daemon.log")
 
 
-def _wait_running(tmp_path: Path, daemon: ManagedProcess, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        assert daemon.alive(), daemon.log_tail()
-        try:
-            if json.loads((tmp_path / "health.json").read_text()).get("state") == "running":
-                return
-        except (OSError, json.JSONDecodeError):
-            pass
-        time.sleep(0.05)
-    raise AssertionError("daemon never reached 'running':\n" + daemon.log_tail())
-
-
-def test_killed_daemon_wheels_stop_within_heartbeat_timeout(tmp_path: Path) -> None:
+@contextlib.contextmanager
+def _driving(tmp_path: Path) -> Iterator[tuple[ManagedProcess, ManagedProcess]]:
+    """Simulator (recording) and a daemon driving a line at 0.2 m/s, both processes; the
+    simulator is stopped (and must exit 0) afterwards, so its record is complete."""
     sim, endpoints = _start_sim(tmp_path, record=True)
     daemon = _start_daemon(tmp_path, endpoints["opencr"],
                            TrajectoryConfig(kind="line", duration=20.0, start_delay_s=0.0, speed=0.2))
     try:
-        _wait_running(tmp_path, daemon)
+        wait_for_health_state(tmp_path / "health.json", "running", (sim, daemon), 30.0)
+        yield sim, daemon
+    finally:
+        daemon.terminate()
+        assert sim.terminate(10.0) == 0
+
+
+def test_killed_daemon_wheels_stop_within_heartbeat_timeout(tmp_path: Path) -> None:
+    with _driving(tmp_path) as (_sim, daemon):
         time.sleep(1.5)
         os.kill(daemon.pid, signal.SIGKILL)  # no chance to stop the wheels itself
         daemon.wait(5.0)
         time.sleep(1.0)
-    finally:
-        daemon.terminate()
-        assert sim.terminate(10.0) == 0
     records = list(read_telemetry(tmp_path / "sim.mcap"))
     beats = [r.t for r in records if r.topic == "/sim/opencr/command" and "heartbeat" in r.payload["values"]]
     goals = [r for r in records if r.topic == "/sim/opencr/goal"]
@@ -106,21 +102,14 @@ def test_killed_daemon_wheels_stop_within_heartbeat_timeout(tmp_path: Path) -> N
 
 
 def test_sigterm_stops_the_wheels_and_exits_zero(tmp_path: Path) -> None:
-    sim, endpoints = _start_sim(tmp_path, record=True)
-    daemon = _start_daemon(tmp_path, endpoints["opencr"],
-                           TrajectoryConfig(kind="line", duration=20.0, start_delay_s=0.0, speed=0.2))
-    try:
-        _wait_running(tmp_path, daemon)
+    with _driving(tmp_path) as (_sim, daemon):
         time.sleep(1.0)
         assert daemon.terminate(10.0) == 0, daemon.log_tail()
-    finally:
-        daemon.terminate()
-        assert sim.terminate(10.0) == 0
     commands = [r.payload["values"] for r in read_telemetry(tmp_path / "sim.mcap")
                 if r.topic == "/sim/opencr/command" and "cmd_velocity_linear_x" in r.payload["values"]]
     assert any(c["cmd_velocity_linear_x"] > 0 for c in commands)
     assert commands[-1]["cmd_velocity_linear_x"] == 0 and commands[-1]["cmd_velocity_linear_y"] == 0
-    assert json.loads((tmp_path / "health.json").read_text())["state"] == "stopped"
+    assert read_json(tmp_path / "health.json")["state"] == "stopped"
 
 
 def test_short_hil_run_passes_and_writes_its_reports(tmp_path: Path) -> None:
