@@ -39,21 +39,19 @@ def test_sim_contract_endpoints_and_clean_exit(tmp_path: Path, sig: signal.Signa
     sim, endpoints = _start_sim(tmp_path)
     path = endpoints["opencr"]
     assert stat.S_ISCHR(os.stat(path).st_mode)
-    proc = psutil.Process(sim.pid)
     os.kill(sim.pid, sig)
     assert sim.wait(10.0) == 0, sim.log_tail()
-    assert not psutil.pid_exists(sim.pid) or proc.status() == psutil.STATUS_ZOMBIE
-    assert not os.path.exists(path) or not _pty_in_use(path)
+    # Nothing of the simulator's process group is left (pty numbers are reused, so the pty path
+    # itself may already belong to someone else).
+    left = [p for p in psutil.process_iter(["pid"]) if _pgid(p.info["pid"]) == sim.pid]
+    assert left == []
 
 
-def _pty_in_use(path: str) -> bool:
-    for p in psutil.process_iter():
-        try:
-            if any(f.path == path for f in p.open_files()):
-                return True
-        except (psutil.Error, OSError):
-            continue
-    return False
+def _pgid(pid: int) -> int | None:
+    try:
+        return os.getpgid(pid)
+    except (ProcessLookupError, PermissionError):
+        return None
 
 
 def _start_daemon(tmp_path: Path, port: str, trajectory: TrajectoryConfig) -> ManagedProcess:

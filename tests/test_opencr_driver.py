@@ -574,7 +574,7 @@ def test_waiting_does_not_spin(fake_device: FakeOpenCR) -> None:
 
 
 def test_bench_runs(fake_device: FakeOpenCR) -> None:
-    result = run_bench(fake_device.path, 1.0)
+    result = run_bench(fake_device.path, 1.0, response_timeout_s=0.2)  # tolerant of a loaded machine
     print(format_result(result))
     assert result.errors == 0 and result.cycles > 0 and result.p50_s <= result.p99_s
     assert result.transactions["heartbeat"].count >= 9

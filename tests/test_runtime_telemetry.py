@@ -3,11 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import textwrap
 import time
 from pathlib import Path
 
@@ -15,6 +10,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from onboard.runtime.bench_telemetry import kill_loss
 from onboard.runtime.clock import SimClock
 from onboard.runtime.telemetry import TelemetryRecord, TelemetryWriter, read_telemetry
 
@@ -89,45 +85,8 @@ def test_quiet_stream_is_flushed_by_timer(tmp_path: Path) -> None:
         w.log("/x", {})
 
 
-CHILD = textwrap.dedent(
-    """
-    import sys, time
-    from onboard.runtime.clock import WallClock
-    from onboard.runtime.loop import FixedRateLoop
-    from onboard.runtime.telemetry import TelemetryWriter
-
-    w = TelemetryWriter(sys.argv[1], flush_interval=0.5)
-    out = sys.stdout
-
-    def body(tick):
-        t = time.time()
-        w.log("/mwor/state", {"k": tick.index, "pose": [0.0, 1.0, 2.0]}, t=t)
-        out.write(f"{tick.index} {t!r}\\n")
-        out.flush()
-
-    FixedRateLoop(200.0, WallClock(), body).run()
-    """
-)
-
-
 def test_sigkill_loses_at_most_last_second(tmp_path: Path) -> None:
-    path = tmp_path / "killed.mcap"
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE, text=True,
-                            env=env)
-    try:
-        assert proc.stdout is not None
-        first = proc.stdout.readline()  # the child is logging
-        assert first, "child produced no output"
-        time.sleep(1.6)
-        t_kill = time.time()
-        proc.send_signal(signal.SIGKILL)
-        rest = proc.stdout.read()
-    finally:
-        proc.kill()
-        proc.wait(timeout=10)
-    logged = {int(k): float(t) for k, t in (line.split() for line in (first + rest).splitlines())}
-    recs = list(read_telemetry(path))
+    logged, recs, t_kill = kill_loss(tmp_path / "killed.mcap", rate_hz=200.0, kill_after=1.6)
     got = [r.payload["k"] for r in recs]
     assert got == sorted(logged)[: len(got)]  # a prefix of what was logged, in order
     must_have = {k for k, t in logged.items() if t < t_kill - 1.0}

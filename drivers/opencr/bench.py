@@ -3,17 +3,27 @@
 ``python -m drivers.opencr.bench --port PATH --seconds 10`` runs read_state +
 set_body_velocity every cycle and the heartbeat every 100 ms, then prints the round trip per
 cycle (p50/p95/p99, ms), the process CPU use (%) and per-transaction statistics.
+
+``python -m drivers.opencr.bench --silent-wait 1`` instead measures the CPU a waiting
+transaction costs: reads to a pty nobody answers, with dynamixel-sdk's own ``PortHandler``
+(which busy-polls) and with ``BlockingPortHandler``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
+import tty
 from dataclasses import dataclass
 
+from dynamixel_sdk import PortHandler
+
+from drivers.opencr import control_table as ct
 from drivers.opencr.client import OpenCRClient, TransactionStats, percentile
 from drivers.opencr.errors import CommError, DeviceError
+from drivers.opencr.port import BlockingPortHandler, StuffingPacketHandler
 
 
 @dataclass(frozen=True)
@@ -81,6 +91,26 @@ def run_bench(
     )
 
 
+def silent_wait_cpu(port_class: type, seconds: float) -> float:
+    """Process CPU (% of one core) while READs to a silent pty time out for ``seconds`` (s)."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    try:
+        port: PortHandler = port_class(os.ttyname(slave))
+        port.openPort()
+        packets = StuffingPacketHandler()
+        wall0, cpu0 = time.monotonic(), time.process_time()
+        while time.monotonic() - wall0 < seconds:
+            packets.readTxRx(port, ct.DEVICE_ID, ct.MWOR_BLOCK_ADDRESS, ct.MWOR_BLOCK_LENGTH)
+            os.read(master, 4096)  # drop the request, answer nothing
+        cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
+        port.closePort()
+    finally:
+        os.close(master)
+        os.close(slave)
+    return 100.0 * cpu / wall
+
+
 def format_result(result: BenchResult) -> str:
     """Human-readable report of a bench run (times in ms)."""
     ms = 1000.0
@@ -101,7 +131,9 @@ def format_result(result: BenchResult) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point; returns the exit status."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--port", required=True, help="serial device path, e.g. /dev/ttyACM0")
+    parser.add_argument("--port", help="serial device path, e.g. /dev/ttyACM0")
+    parser.add_argument("--silent-wait", type=float, metavar="S",
+                        help="instead: CPU use of S seconds of reads timing out on a silent pty, SDK vs ours")
     parser.add_argument("--seconds", type=float, default=10.0, help="duration (s)")
     parser.add_argument("--rate", type=float, default=50.0, help="control rate (Hz)")
     parser.add_argument("--vx", type=float, default=0.0, help="commanded vx (m/s)")
@@ -109,6 +141,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--wz", type=float, default=0.0, help="commanded wz (rad/s)")
     parser.add_argument("--timeout", type=float, default=0.02, help="response timeout (s)")
     args = parser.parse_args(argv)
+    if args.silent_wait:
+        for port_class in (PortHandler, BlockingPortHandler):
+            cpu = silent_wait_cpu(port_class, args.silent_wait)
+            print(f"{port_class.__name__:20s} waiting on a silent device: {cpu:5.1f} % of one core")
+        return 0
+    if not args.port:
+        parser.error("--port is required (or --silent-wait)")
     result = run_bench(
         args.port,
         args.seconds,
