@@ -1,0 +1,1 @@
+"""Lane detection: the RANSAC and SegNet methods behind one interface (see types.py)."""
