@@ -53,6 +53,8 @@ class LaneFrame:
     """Result of one frame.
 
     left/right: the ego lane's boundaries (None where not found).
+    neighbours: boundaries of the neighbouring lanes found beyond left and right (the next
+        boundary one lane width further out on either side), ordered left to right.
     radius_m: radius of curvature at the bottom of the image (the mean of the two sides where both
         exist; inf for a straight lane). offset_m: vehicle (image centre) minus lane centre at the
         bottom row, positive when the vehicle is right of the centre. confidence: 0..1.
@@ -65,6 +67,12 @@ class LaneFrame:
     offset_m: float | None
     confidence: float
     timings_ms: dict[str, float] = field(default_factory=dict)
+    neighbours: tuple[LaneBoundary, ...] = ()
+
+    def boundaries(self) -> list[LaneBoundary]:
+        """Every boundary found (neighbours and ego), ordered by image x at the bottom."""
+        found = [b for b in (self.left, self.right, *self.neighbours) if b is not None]
+        return sorted(found, key=lambda b: float(b.image_points[-1, 0]) if len(b.image_points) else 0.0)
 
     @property
     def found(self) -> bool:
