@@ -14,7 +14,7 @@ all: test
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[sim,train,test]'
+	$(BIN)/python -m pip install --quiet -e '.[sim,train,test,cluster]'
 	touch $(STAMP)
 
 venv: $(STAMP)
