@@ -32,23 +32,55 @@ reports the bus frames per second and load (bits on the wire with stuff bits / 1
 simulator's bus monitor), the daemon's control-loop jitter, the odometry's error, the exit codes,
 and that both axes are IDLE after the daemon's SIGTERM. Plots: trajectory, error over time and,
 with the fan, fan tilt over time (PNG, into the report).
+
+Fault cells (``FAULT_NAMES``, built by ``cell_spec``): link faults go through a
+:class:`hil.proxies.can_relay.SlcanRelay` between the daemon's slcan channel and the simulator's
+adapter pty; device faults through the simulator's ``--fault-plan``. The plan's t = 0 is the moment
+the daemon reports it is following the path (the relay's clock starts, the simulator gets SIGUSR1).
+Defined behaviour and its figures:
+
+* ``can-loss`` (1 s of 100 % frame loss) and ``can-bus-off`` (1 s bus-off): the daemon cannot reach
+  the controllers, so it must go safe — it declares a fault (its IMU goes silent within
+  ``imu.timeout_s``) within ``safe_limit_s``, tries to idle the axes and exits 3 for systemd to
+  restart it — and the controllers' watchdogs disarm both axes 0.5 s (± 5 ms, + 50 ms) after the
+  last Set_Input_Vel they received; both axes stay IDLE to the end. A restarted daemon brings the
+  robot up again; recovery inside one daemon's life is not a requirement.
+* ``can-error-frames`` (1 % of the frames each way destroyed: garbled lines both ends must reject):
+  zero corrupted commands executed (every Set_Input_Vel the controllers applied equals, in float32,
+  a motor speed the daemon commanded, or zero), the adapter rejected every garbled line the relay
+  sent it, and the path is completed within the looser ``fault_rms_limit_m`` / ``fault_max_limit_m``.
+* ``motor-error`` (axis 0 reports DRV_FAULT 3 s into the run): the daemon stops the other axis too,
+  within ``motor_error_limit_s`` of the fault axis's disarm, and exits 3; both axes IDLE at the end.
+* ``imu-stuck`` (the IMU repeats its last reading for 2 s): the daemon has no stuck-value detector
+  (fresh frames keep coming), so the honest criterion is that the deviation stays bounded
+  (``stuck_max_limit_m``) and the path is completed; ``imu_stuck_detected`` reports whether the daemon
+  noticed.
+* ``imu-noisy`` (σ = 0.02 rad on roll, pitch, yaw for the whole run): the path is completed within
+  ``fault_rms_limit_m`` / ``fault_max_limit_m``.
+
+Each cell writes ``faults.json`` (windows as applied, s on the plots' time axis, with the relay's
+counts) and shades them in its error plot.
 """
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import signal
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from drivers.canmotor.protocol import AxisError, AxisState
-from hil.mwor_run import jetbridge_command
+from hil.faults import DEVICE_FAULTS, LINK_FAULTS, NO_FAULT, FaultPlan
+from hil.mwor_run import FaultSpec, jetbridge_command, shade, write_faults_json
 from hil.process import ManagedProcess, ProcessFailedError, check_alive, read_json, stop_all, wait_for_endpoints
+from hil.proxies.can_relay import SlcanRelay
 from hil.report import CellResult, Figure
 from onboard.control.sphere_paths import make_path
 from onboard.daemons.sphere import (
@@ -114,6 +146,14 @@ class SphereRunSpec:
     curve_max_limit_m: float = 0.15
     fan_tilt_limit_deg: float = 10.0
     startup_timeout_s: float = 60.0
+    fault: FaultPlan = field(default=NO_FAULT)
+    seed: int = 0
+    safe_limit_s: float = 0.5
+    motor_error_limit_s: float = 0.3
+    fault_rms_limit_m: float = 0.08
+    fault_max_limit_m: float = 0.15
+    stuck_max_limit_m: float = 0.3
+    min_commands_checked: int = 100
 
     def __post_init__(self) -> None:
         if self.scenario not in SCENARIOS:
@@ -129,7 +169,15 @@ class SphereRunSpec:
     @property
     def name(self) -> str:
         length = "" if self.length_m is None else f"-{self.length_m:g}m"
-        return f"sphere-{self.scenario}{length}"
+        fault = "" if self.fault.name == "none" else f"-{self.fault.name}"
+        seed = f"-s{self.seed}" if self.seed else ""
+        return f"sphere-{self.scenario}{length}{fault}{seed}"
+
+    @property
+    def goes_safe(self) -> bool:
+        """Whether the fault takes the link away, so that the daemon must stop and exit."""
+        return bool(self.fault.kinds & {"bus_off"}) or any(
+            w.kind == "frame_loss" and w.param("rate", 0.0) >= 1.0 for w in self.fault.windows)
 
     def trajectory(self) -> TrajectoryConfig:
         d = self.definition
@@ -140,6 +188,43 @@ class SphereRunSpec:
         """About how long the daemon takes over the path (s)."""
         path = make_path(self.trajectory())
         return path.length / self.speed_mps + 4.0
+
+
+SCENARIO_NAMES: tuple[str, ...] = tuple(SCENARIOS)
+FAULTS: dict[str, FaultSpec] = {
+    "can-loss": FaultSpec((("frame_loss", {"rate": 1.0}),), 3.0, 1.0),
+    "can-bus-off": FaultSpec((("bus_off", {}),), 3.0, 1.0),
+    "can-error-frames": FaultSpec((("error_frames", {"rate": 0.01}),), 0.0, 1e9),
+    "motor-error": FaultSpec((("motor_error", {"node": 0.0, "error": 0x20}),), 3.0, 1e9),
+    "imu-stuck": FaultSpec((("sensor_stuck", {}),), 3.0, 2.0),
+    "imu-noisy": FaultSpec((("sensor_noisy", {"sigma": 0.02}),), 0.0, 1e9),
+}
+FAULT_NAMES: tuple[str, ...] = ("none", *FAULTS)
+
+
+def cell_spec(scenario: str, fault: str = "none", seed: int = 0, params: Mapping[str, Any] | None = None,
+              fault_params: Mapping[str, Any] | None = None) -> SphereRunSpec:
+    """The RunSpec of one cell (see ``hil.mwor_run.cell_spec``); ValueError names the bad item."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"sphere: unknown scenario {scenario!r}; known: {', '.join(SCENARIO_NAMES)}")
+    if fault not in FAULT_NAMES:
+        raise ValueError(f"sphere: unknown fault {fault!r}; known: {', '.join(FAULT_NAMES)}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"sphere: seed must be an integer >= 0, got {seed!r}")
+    if fault == "none" and fault_params:
+        raise ValueError("sphere: fault_params given for fault 'none'")
+    plan = NO_FAULT if fault == "none" else FAULTS[fault].plan(fault, seed, fault_params)
+    overrides = dict(params or {})
+    fields = set(SphereRunSpec.__dataclass_fields__) - {"fault", "seed", "scenario"}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"sphere: unknown parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(fields))}")
+    for key, value in overrides.items():
+        if key == "length_m" and value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise ValueError(f"sphere: parameter {key} must be a finite number, got {value!r}")
+    return SphereRunSpec(scenario=scenario, fault=plan, seed=seed, **overrides)
 
 
 def simulator_command() -> list[str]:
@@ -182,7 +267,7 @@ def _first_fifth_last_fifth(values: np.ndarray) -> tuple[float, float]:
 
 
 def judge(out_dir: Path, spec: SphereRunSpec, codes: dict[str, int | None],
-          kill_wall: float | None = None) -> tuple[list[Figure], dict[str, np.ndarray]]:
+          kill_wall: float | None = None, interrupted: bool = False) -> tuple[list[Figure], dict[str, np.ndarray]]:
     """Figures of one cell from ``sim.mcap`` (ground truth, bus, axes) and ``daemon.mcap`` (its run)."""
     d = spec.definition
     sim, daemon = _topics(out_dir / "sim.mcap"), _topics(out_dir / "daemon.mcap")
@@ -195,6 +280,7 @@ def judge(out_dir: Path, spec: SphereRunSpec, codes: dict[str, int | None],
     run_start = next((r.t for r in cmds if r.payload["t_path"] >= 0.0), cmds[-1].t)
     done = [r.t for r in daemon.get("/sphere/event", []) if r.payload.get("event") == "path done"]
     run_end = kill_wall if kill_wall is not None else (done[0] if done else cmds[-1].t)
+    stopped = d.kill or interrupted
     inside = (t_truth >= run_start) & (t_truth <= run_end)
     if inside.sum() < 10:
         raise ProcessFailedError(f"only {int(inside.sum())} ground-truth samples inside the run")
@@ -208,9 +294,9 @@ def judge(out_dir: Path, spec: SphereRunSpec, codes: dict[str, int | None],
     first, last = _first_fifth_last_fifth(err)
     figures: list[Figure] = []
     closed_loop = d.motion
-    if d.kill:
-        figures += [Figure("rms_trajectory_error", rms, "m", description="until the kill"),
-                    Figure("max_trajectory_error", peak, "m", description="until the kill")]
+    if stopped:
+        figures += [Figure("rms_trajectory_error", rms, "m", description="until the kill or fault"),
+                    Figure("max_trajectory_error", peak, "m", description="until the kill or fault")]
     elif not closed_loop:
         figures += [
             Figure("rms_trajectory_error", rms, "m", description="distance of the ball's centre from the path, RMS"),
@@ -248,13 +334,13 @@ def judge(out_dir: Path, spec: SphereRunSpec, codes: dict[str, int | None],
         tilt_max = float(np.degrees(np.nanmax(np.abs(fan)))) if np.isfinite(fan).any() else None
         figures.append(Figure("max_fan_tilt", tilt_max, "deg", spec.fan_tilt_limit_deg if d.balance else None,
                               "<=", "largest |φ_b| of the fan over the run (ground truth)"))
-    figures.append(Figure("path_completed", float(bool(done)) if not d.kill else None, "",
-                          None if d.kill else 1.0, ">=", "the daemon reported the path's end"))
+    figures.append(Figure("path_completed", float(bool(done)) if not stopped else None, "",
+                          None if stopped else 1.0, ">=", "the daemon reported the path's end"))
     figures += _bus_figures(sim, run_start, run_end)
     figures += _daemon_figures(daemon, read_json(out_dir / "health.json").get("loop") or {}, t_truth, pos,
                                run_start, run_end)
     figures += _axis_figures(sim, spec, codes, kill_wall)
-    series = {"t": t_run, "x": xy[:, 0], "y": xy[:, 1], "err": err, "fan": fan,
+    series = {"t": t_run, "t_wall": t_truth[inside], "x": xy[:, 0], "y": xy[:, 1], "err": err, "fan": fan,
               "ref_x": path.points[:, 0], "ref_y": path.points[:, 1]}
     state = daemon.get("/sphere/state", [])
     est = np.array([r.payload["position"] for r in state if run_start <= r.t <= run_end])
@@ -347,7 +433,8 @@ def _axis_figures(sim: dict[str, list], spec: SphereRunSpec, codes: dict[str, in
     return figures
 
 
-def plot(out_dir: Path, series: dict[str, np.ndarray], spec: SphereRunSpec, kill_s: float | None = None) -> list[Path]:
+def plot(out_dir: Path, series: dict[str, np.ndarray], spec: SphereRunSpec, kill_s: float | None = None,
+         fault_spans: list[tuple[float, float, str]] | None = None) -> list[Path]:
     """Trajectory, error over time and (with the fan) fan tilt over time, as PNG files."""
     import matplotlib
 
@@ -379,8 +466,10 @@ def plot(out_dir: Path, series: dict[str, np.ndarray], spec: SphereRunSpec, kill
 
     fig, ax = plt.subplots(figsize=(8.0, 3.4))
     ax.plot(series["t"], series["err"] * 100.0, "C3", lw=1.4)
+    shade(ax, fault_spans or [])
     if kill_s is not None:
         ax.axvline(kill_s, color="k", ls=":", label="daemon killed")
+    if kill_s is not None or fault_spans:
         ax.legend(fontsize=8)
     ax.set_xlabel("time on the path (s)")
     ax.set_ylabel("trajectory error (cm)")
@@ -422,36 +511,183 @@ def _wait_for_phase(health_path: Path, prefix: str, procs: tuple[ManagedProcess,
                              + "\n".join(p.log_tail() for p in procs))
 
 
+def float32(value: float) -> float:
+    """``value`` as the CAN frame carries it (IEEE float32)."""
+    return float(np.float32(value))
+
+
+def corrupted_input_vel(applied: list[tuple[int, float]], commanded: Mapping[int, set[float]]) -> int:
+    """Set_Input_Vel values (node, rev/s) the controllers applied that the daemon never commanded
+    (compared in float32; zero, the daemon's bring-up and stop value, always counts as commanded)."""
+    return sum(1 for node, value in applied if value != 0.0 and float32(value) not in commanded.get(node, set()))
+
+
+def reaction_between(events: list[dict], first_node: int, other_node: int, error_bits: int) -> float | None:
+    """Seconds from ``first_node`` going IDLE with ``error_bits`` to ``other_node`` going IDLE after it."""
+    fault = next((e for e in events if e["node"] == first_node and e["axis_state"] == int(AxisState.IDLE)
+                  and e["axis_error"] & error_bits), None)
+    if fault is None:
+        return None
+    other = next((e for e in events if e["node"] == other_node and e["t"] >= fault["t"]
+                  and e["axis_state"] == int(AxisState.IDLE)), None)
+    return None if other is None else other["t"] - fault["t"]
+
+
+def _fault_windows_wall(spec: SphereRunSpec, sim: dict[str, list], relay_windows: list[dict],
+                        t0_wall: float | None, end_wall: float) -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = []
+    if t0_wall is not None:
+        for w in relay_windows:
+            if w.get("start_s") is not None:
+                end = w.get("end_s")
+                out.append({**w, "start": t0_wall + w["start_s"],
+                            "end": end_wall if end is None else min(end_wall, t0_wall + end)})
+    for r in sim.get("/sim/fault", []):
+        if r.payload["edge"] == "start":
+            out.append({"kind": r.payload["kind"], "start": r.t, "end": end_wall})
+        else:
+            for w in reversed(out):
+                if w["kind"] == r.payload["kind"] and w["end"] == end_wall:
+                    w["end"] = r.t
+                    break
+    return out
+
+
+def judge_faults(spec: SphereRunSpec, sim: dict[str, list], daemon: dict[str, list], windows: list[dict[str, Any]],
+                 relay_stats: dict[str, Any] | None, codes: dict[str, int | None]) -> list[Figure]:
+    """The fault cell's own figures (module docstring), from the simulator's record."""
+    kinds = spec.fault.kinds
+    figures: list[Figure] = []
+    events = [r.payload for r in sim.get("/sim/axis/state", [])]
+    faults = [r for r in daemon.get("/sphere/event", []) if r.payload.get("event") == "fault"]
+    start = min((w["start"] for w in windows), default=None)
+    if spec.goes_safe or "motor_error" in kinds:
+        first_fault = next((r for r in faults if start is not None and r.t >= start - 0.05), None)
+        cmd_t = [r.t for r in daemon.get("/sphere/cmd", [])]
+        last_cmd = max(cmd_t) if cmd_t else None
+        figures += [
+            Figure("daemon_stopped_driving_after", None if last_cmd is None or start is None or first_fault is None
+                   else max(0.0, last_cmd - start), "s",
+                   spec.safe_limit_s if spec.goes_safe else spec.motor_error_limit_s, "<=",
+                   "fault window start → the daemon's last control command (it then idles the axes)"),
+            Figure("daemon_fault_event_after", None if first_fault is None or start is None else first_fault.t - start,
+                   "s", description="fault window start → the daemon's fault event (logged once its IDLE requests "
+                   "were confirmed or timed out)"),
+            Figure("daemon_went_safe", 1.0 if codes.get("daemon") == 3 else 0.0, "", 1.0, ">=",
+                   f"the daemon exited 3 after the fault (for systemd to restart it); exit code {codes.get('daemon')}"),
+        ]
+    if "motor_error" in kinds:
+        w = next(w for w in spec.fault.windows if w.kind == "motor_error")
+        node = int(w.param("node", 0))
+        other = next(n for n in (0, 1) if n != node)
+        figures.append(Figure("other_axis_idle_after_motor_error",
+                              reaction_between(events, node, other, int(w.param("error", 0x20))), "s",
+                              spec.motor_error_limit_s, "<=",
+                              "faulted axis disarmed (error in its heartbeat) → the other axis IDLE"))
+    if kinds & {"error_frames", "frame_loss"} and not spec.goes_safe:
+        commanded: dict[int, set[float]] = {0: set(), 1: set()}
+        for r in daemon.get("/sphere/cmd", []):
+            for n, v in enumerate(r.payload["motor_speed"]):
+                commanded.setdefault(n, set()).add(float32(v))
+        applied = [(int(r.payload["node"]), float(r.payload["input_vel"]))
+                   for r in sim.get("/sim/canmotor/input_vel", []) if r.payload["accepted"]]
+        summary = sim.get("/sim/summary", [])
+        adapter = summary[-1].payload.get("adapter", {}) if summary else {}
+        to_dev = (relay_stats or {}).get("to_device", {})
+        garbled = to_dev.get("garbled", 0) + (relay_stats or {}).get("to_host", {}).get("garbled", 0)
+        figures += [
+            Figure("corrupted_commands_executed", float(corrupted_input_vel(applied, commanded)), "", 0.0, "<=",
+                   "Set_Input_Vel the controllers applied that the daemon never commanded"),
+            Figure("commands_checked", float(len(applied)), "", float(spec.min_commands_checked), ">=",
+                   "Set_Input_Vel the controllers applied (each compared)"),
+            Figure("frames_destroyed", float(garbled + to_dev.get("lost", 0)), "", 1.0, ">=",
+                   "frames the relay garbled or lost"),
+            Figure("adapter_rejected_lines", float(adapter.get("errors", 0)), "", float(to_dev.get("garbled", 0)),
+                   ">=", "lines the simulated adapter refused (bell): at least every garbled line sent to it"),
+        ]
+    if "sensor_stuck" in kinds:
+        w = next(w for w in windows if w["kind"] == "sensor_stuck")
+        noticed = any(w["start"] <= r.t <= w["end"] + 0.5 for r in faults)
+        figures.append(Figure("imu_stuck_detected", 1.0 if noticed else 0.0, "",
+                              description="whether the daemon declared a fault while the IMU was stuck"))
+    if relay_stats is not None:
+        for direction in ("to_device", "to_host"):
+            d = relay_stats[direction]
+            figures.append(Figure(f"relay_frames_{direction}", float(d.get("frames", 0)), "",
+                                  description=f"frame lines through the relay {direction}; " + ", ".join(
+                                      f"{k} {v}" for k, v in d.items() if k in ("lost", "garbled", "bus_off_dropped",
+                                                                                  "bells", "invalid_frame_lines"))))
+    return figures
+
+
+def _fault_limits(spec: SphereRunSpec, figures: list[Figure]) -> list[Figure]:
+    kinds = spec.fault.kinds
+    out = []
+    for f in figures:
+        if kinds & {"error_frames", "sensor_noisy"} and not spec.goes_safe:
+            if f.name == "rms_trajectory_error":
+                f = replace(f, limit=spec.fault_rms_limit_m, op="<=")
+            elif f.name == "max_trajectory_error":
+                f = replace(f, limit=spec.fault_max_limit_m, op="<=")
+        if "sensor_stuck" in kinds:
+            if f.name == "rms_trajectory_error":
+                f = replace(f, limit=None)
+            elif f.name == "max_trajectory_error":
+                f = replace(f, limit=spec.stuck_max_limit_m, op="<=")
+        if (spec.goes_safe or "motor_error" in kinds) and f.name in ("daemon_exit_code", "loop_period_error_p99"):
+            continue  # exit 3 is the expected outcome (judged by daemon_went_safe)
+        if f.name.startswith("error_") and kinds & {"sensor_stuck", "sensor_noisy", "error_frames"}:
+            f = replace(f, limit=None)
+        out.append(f)
+    return out
+
+
 def run_cell(out_dir: Path, spec: SphereRunSpec, progress: Callable[[str], None] = print) -> CellResult:
     """Run one spherical-robot cell in ``out_dir``; never leaves a process behind."""
     out_dir = out_dir.absolute()
     out_dir.mkdir(parents=True, exist_ok=True)
     d = spec.definition
-    result = CellResult(name=spec.name, robot="sphere", scenario=spec.scenario,
-                        fault="daemon killed" if d.kill else "none")
+    fault_name = spec.fault.name if spec.fault.windows else ("daemon killed" if d.kill else "none")
+    result = CellResult(name=spec.name, robot="sphere", scenario=spec.scenario, fault=fault_name)
     t0 = time.monotonic()
     sim = daemon = None
+    relay: SlcanRelay | None = None
     codes: dict[str, int | None] = {}
+    link_plan, device_plan = spec.fault.only(LINK_FAULTS), spec.fault.only(DEVICE_FAULTS)
+    t0_wall: float | None = None
     try:
         endpoints_path = out_dir / "endpoints.json"
         endpoints_path.unlink(missing_ok=True)
-        for name in ("sim.mcap", "daemon.mcap", "health.json"):
+        for name in ("sim.mcap", "daemon.mcap", "health.json", "faults.json"):
             (out_dir / name).unlink(missing_ok=True)
         heading = spec.heading_offset_deg
         sim_argv = [*simulator_command(), "--endpoints", str(endpoints_path), "--record", str(out_dir / "sim.mcap"),
                     f"--start={d.start[0]},{d.start[1]}", f"--heading={heading}"]
         if d.fan:
             sim_argv.append("--fan")
+        if device_plan.windows:
+            sim_argv += ["--fault-plan", str(device_plan.save(out_dir / "fault_plan.json"))]
         sim = ManagedProcess("simulator", sim_argv, out_dir / "sim.log")
         endpoints = wait_for_endpoints(endpoints_path, sim, spec.startup_timeout_s)
         progress(f"[{spec.name}] simulator up: {endpoints['can']['interface']} on {endpoints['can']['channel']}")
+        if link_plan.windows:
+            relay = SlcanRelay(endpoints["can"]["channel"], link_plan, link=out_dir / "can-relay").start()
+            endpoints = {**endpoints, "can": {**endpoints["can"], "channel": relay.endpoint}}
+            progress(f"[{spec.name}] CAN fault relay on {relay.endpoint}: {', '.join(sorted(link_plan.kinds))}")
         config_path = out_dir / "sphere.toml"
         config_path.write_text(dump_config(daemon_config(endpoints, out_dir, spec)))
         daemon = ManagedProcess("daemon", [*daemon_command(), "--config", str(config_path)], out_dir / "daemon.log")
         health_path = out_dir / "health.json"
         _wait_for_phase(health_path, "following", (sim, daemon), spec.startup_timeout_s)
         started = time.monotonic()
+        if spec.fault.windows:  # the plan's t = 0: the daemon is on the path
+            t0_wall = time.time()
+            if relay is not None:
+                relay.set_t0(started)
+            if device_plan.windows:
+                os.kill(sim.pid, signal.SIGUSR1)
         kill_wall = None
+        interrupted = spec.goes_safe or "motor_error" in spec.fault.kinds
         if d.kill:
             while time.monotonic() - started < spec.kill_after_s:
                 check_alive(sim, daemon)
@@ -461,22 +697,52 @@ def run_cell(out_dir: Path, spec: SphereRunSpec, progress: Callable[[str], None]
             os.killpg(daemon.pid, signal.SIGKILL)
             codes["daemon"] = daemon.wait(5.0)
             time.sleep(spec.watchdog_s + 1.0)
+        elif interrupted:  # the daemon must go safe; watch until 3 s after the (last) window's start
+            progress(f"[{spec.name}] {spec.fault.name}: the daemon must go safe")
+            deadline = started + max(w.start_s for w in spec.fault.windows) + 3.0
+            while time.monotonic() < deadline:
+                check_alive(sim)
+                time.sleep(0.05)
+            codes["daemon"] = daemon.terminate(10.0)
         else:
             progress(f"[{spec.name}] daemon on the path ({spec.definition.kind}, about {spec.expected_run_s():.0f} s)")
             _wait_for_phase(health_path, "done", (sim, daemon), spec.expected_run_s() * 1.5 + 10.0)
             time.sleep(0.5)
             codes["daemon"] = daemon.terminate(10.0)
             time.sleep(0.3)  # the simulator records the axes going idle
+        relay_stats = None
+        if relay is not None:
+            relay.stop()
+            relay_stats = relay.stats
+            (out_dir / "relay.json").write_text(json.dumps({**relay_stats, "events": relay.events}, indent=1))
         codes["simulator"] = sim.terminate(10.0)
-        figures, series = judge(out_dir, spec, codes, kill_wall)
+        window_start = None
+        if spec.goes_safe and t0_wall is not None:
+            window_start = t0_wall + min(w.start_s for w in spec.fault.windows)
+        figures, series = judge(out_dir, spec, codes, kill_wall if kill_wall is not None else window_start,
+                                interrupted=interrupted)
+        spans: list[tuple[float, float, str]] = []
+        if spec.fault.windows:
+            sim_log, daemon_log = _topics(out_dir / "sim.mcap"), _topics(out_dir / "daemon.mcap")
+            windows = _fault_windows_wall(spec, sim_log, relay_stats["windows"] if relay_stats else [], t0_wall,
+                                          float(series["t_wall"][-1]) if len(series["t_wall"]) else time.time())
+            axis0 = float(series["t_wall"][0] - series["t"][0])
+            spans = write_faults_json(out_dir, windows, axis0)
+            figures = _fault_limits(spec, figures) + judge_faults(spec, sim_log, daemon_log, windows, relay_stats,
+                                                                  codes)
+            figures.append(Figure("fault_windows_applied", float(len(windows)), "", float(len(spec.fault.windows)),
+                                  ">=", "fault windows the relay and the simulator actually applied"))
         result.figures = figures
-        result.plots = plot(out_dir, series, spec, spec.kill_after_s if kill_wall is not None else None)
+        result.plots = plot(out_dir, series, spec, spec.kill_after_s if kill_wall is not None else None, spans)
     except (ProcessFailedError, OSError, KeyError, ValueError) as exc:
         result.error = f"{type(exc).__name__}: {exc}"
     finally:
+        if relay is not None:
+            relay.stop()
         stop_all((sim, daemon), result.logs)
         result.duration_s = time.monotonic() - t0
     return result
 
 
-__all__ = ["SCENARIOS", "Scenario", "SphereRunSpec", "daemon_config", "judge", "plot", "run_cell"]
+__all__ = ["FAULT_NAMES", "SCENARIOS", "SCENARIO_NAMES", "Scenario", "SphereRunSpec", "cell_spec", "daemon_config",
+           "judge", "plot", "run_cell"]

@@ -15,6 +15,11 @@ import signal
 import sys
 from pathlib import Path
 from types import FrameType
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from hil.faults import FaultPlan
+    from sim_backends.mwor_sim import DeviceFaultSchedule
 
 if importlib.util.find_spec("pybullet") is None:  # the `sim` extra is not installed
     raise ImportError("the simulators need the 'sim' extra (pip install 'jetbridge[sim]')")
@@ -26,13 +31,19 @@ def _run_mwor(args: argparse.Namespace) -> int:
 
     setup_logging(args.log_level, fmt=args.log_format)
     log = logging.getLogger("jetbridge.sim.mwor")
-    sim = MworSimulator(record=args.record, link=args.link)
+    try:
+        plan = load_fault_plan(args.fault_plan)
+    except ValueError as exc:
+        log.error(str(exc))
+        return 2
+    sim = MworSimulator(record=args.record, link=args.link, fault_plan=plan)
 
     def _on_signal(signum: int, _frame: FrameType | None) -> None:
         sim.stop()
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, _on_signal)
+    arm_fault_start(sim.faults, args.fault_epoch)
     try:
         sim.start()
         sim.check_answers()
@@ -47,6 +58,35 @@ def _run_mwor(args: argparse.Namespace) -> int:
         sim.close()
     log.info("simulator stopped", extra=figures)
     return 0
+
+
+def load_fault_plan(path: Path | None) -> FaultPlan:
+    """The plan in ``path`` (``hil.faults`` JSON), or the empty plan; ValueError naming the file."""
+    from hil.faults import NO_FAULT, FaultPlan
+
+    return NO_FAULT if path is None else FaultPlan.load(path)
+
+
+def arm_fault_start(schedule: DeviceFaultSchedule, epoch: float | None) -> None:
+    """The plan's t = 0: ``--fault-epoch`` (UNIX s) when given, else the moment SIGUSR1 arrives."""
+    import time
+
+    if epoch is not None:
+        schedule.start_at_epoch(epoch)
+
+    def _scenario_starts(signum: int, _frame: FrameType | None) -> None:
+        schedule.start_at(time.monotonic())
+
+    signal.signal(signal.SIGUSR1, _scenario_starts)
+
+
+def add_fault_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--fault-plan FILE`` and ``--fault-epoch S`` (device faults; the plan's time origin)."""
+    parser.add_argument("--fault-plan", type=Path, metavar="FILE",
+                        help="device faults to inject (hil.faults FaultPlan JSON); times count from the scenario's "
+                        "start: SIGUSR1 (sent by the HIL harness when the daemon starts its mission) or --fault-epoch")
+    parser.add_argument("--fault-epoch", type=float, metavar="UNIX_S",
+                        help="the scenario's start as wall-clock time (s since the epoch) instead of SIGUSR1")
 
 
 def _run_quad(args: argparse.Namespace) -> int:
@@ -66,8 +106,13 @@ def _run_quad(args: argparse.Namespace) -> int:
             if not sep:
                 raise ValueError(f"--param takes NAME=VALUE, got {item!r}")
             params[name.strip()] = float(value)
+        plan = None
+        if args.fault_plan is not None:
+            from hil.faults import DEVICE_FAULTS, FaultPlan
+
+            plan = FaultPlan.load(args.fault_plan).only(DEVICE_FAULTS)
         sim = QuadSimulator(mavlink=args.mavlink, vehicle=args.vehicle, world=args.world, signing_key=key,
-                            record=args.record, params=params)
+                            record=args.record, params=params, fault_plan=plan)
     except (ValueError, OSError, SigningKeyError) as exc:
         log.error(str(exc))
         return 2
@@ -109,6 +154,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                       help="also make PATH a symlink to the pty (a stable name, like /dev/serial/by-id/…); "
                       "the endpoints file then names PATH")
     mwor.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until signalled)")
+    add_fault_arguments(mwor)
     mwor.add_argument("--log-format", choices=("json", "text"), default="json")
     mwor.add_argument("--log-level", default="INFO")
     mwor.set_defaults(func=_run_mwor)
@@ -130,6 +176,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     quad.add_argument("--record", type=Path, metavar="FILE.mcap", help="record ground truth and mode changes")
     quad.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                       help="set an autopilot parameter at boot, e.g. COM_OBL_RC_ACT=4 (repeatable)")
+    quad.add_argument("--fault-plan", type=Path, metavar="FILE",
+                      help="device faults to inject (FaultPlan JSON: device_silent, sensor_stuck, sensor_noisy); "
+                      "times count from the autopilot's first entry into OFFBOARD; link faults in it are ignored")
     quad.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: until signalled)")
     quad.add_argument("--log-format", choices=("json", "text"), default="json")
     quad.add_argument("--log-level", default="INFO")

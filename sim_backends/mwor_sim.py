@@ -5,6 +5,11 @@ side answers on the pty endpoint's thread; the firmware's 20 ms tick (heartbeat 
 goals, sensor refresh) runs on the physics thread under the endpoint's lock. Ground truth and
 the device's own record of what it received and applied go to an MCAP file (``--record``),
 which the HIL harness judges a run by.
+
+Device faults (``fault_plan``, a ``hil.faults.FaultPlan``; see :class:`DeviceFaultSchedule` for
+its time origin): ``device_silent`` — the board's serial side hangs for the window: it reads and
+answers nothing (the firmware's tick keeps running, so its 500 ms heartbeat rule stops the
+wheels). Each window's start and end go to ``/sim/fault`` in the record.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from typing import TYPE_CHECKING
 
 import serial
 
+from hil.faults import NO_FAULT, FaultPlan, FaultWindow
 from onboard.runtime.telemetry import TelemetryWriter
 from sim_backends.mecanum_world import MecanumWorld, MecanumWorldConfig
 from sim_backends.opencr.device import SimulatedOpenCR
@@ -50,6 +56,57 @@ def write_json_atomic(path: Path, data: dict) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     tmp.write_text(json.dumps(data, indent=2))
     os.replace(tmp, path)
+
+
+class DeviceFaultSchedule:
+    """The device faults of a plan on the simulator's monotonic clock.
+
+    The plan's t = 0 is the scenario's start, which the simulator learns from the harness:
+    :meth:`start_at` with a monotonic time (the CLI calls it on SIGUSR1, sent by the harness at the
+    moment the daemon starts its mission) or :meth:`start_at_epoch` with a wall-clock time (UNIX s,
+    ``--fault-epoch``). Until then no fault is active. :meth:`edges` returns each window's start
+    and end once, as the time passes them.
+    """
+
+    def __init__(self, plan: FaultPlan, kinds: frozenset[str] | set[str]) -> None:
+        self.plan = plan.only(kinds)
+        self.t0: float | None = None
+        self._started: set[int] = set()
+        self._ended: set[int] = set()
+        #: (kind, "start"/"end", plan time s, monotonic s) of every edge passed.
+        self.log: list[tuple[str, str, float, float]] = []
+
+    def start_at(self, t0_monotonic: float) -> None:
+        self.t0 = float(t0_monotonic)
+
+    def start_at_epoch(self, epoch_s: float) -> None:
+        self.t0 = float(epoch_s) - (time.time() - time.monotonic())
+
+    def plan_time(self, now: float) -> float | None:
+        return None if self.t0 is None else now - self.t0
+
+    def active(self, now: float, kind: str | None = None) -> list[FaultWindow]:
+        t = self.plan_time(now)
+        if t is None:
+            return []
+        return self.plan.active(t, None if kind is None else (kind,))
+
+    def edges(self, now: float) -> list[tuple[FaultWindow, bool]]:
+        """(window, starting) for every window edge passed since the last call."""
+        t = self.plan_time(now)
+        if t is None:
+            return []
+        out = []
+        for i, w in enumerate(self.plan.windows):
+            if i not in self._started and t >= w.start_s:
+                self._started.add(i)
+                out.append((w, True))
+                self.log.append((w.kind, "start", t, now))
+            if i in self._started and i not in self._ended and t >= w.end_s:
+                self._ended.add(i)
+                out.append((w, False))
+                self.log.append((w.kind, "end", t, now))
+        return out
 
 
 class _MworRig:
@@ -112,9 +169,10 @@ class MworSimulator(_MworRig):
     """``run()`` paces the physics in real time until ``stop()``; the firmware ticks on this thread."""
 
     def __init__(self, config: MworSimConfig | None = None, record: Path | None = None,
-                 link: Path | None = None) -> None:
+                 link: Path | None = None, fault_plan: FaultPlan = NO_FAULT) -> None:
         super().__init__(config, link)
         self.recorder = TelemetryWriter(record) if record is not None else None
+        self.faults = DeviceFaultSchedule(fault_plan, {"device_silent"})
         self._stop = threading.Event()
         self.busy_s = 0.0
         self.wall_s = 0.0
@@ -157,6 +215,7 @@ class MworSimulator(_MworRig):
                 next_deadline = now
             if now >= next_tick:
                 with self._lock:
+                    self._apply_faults(now)
                     self.device.tick(now)
                     self._drain_device_record()
                 next_tick += cfg.firmware_tick_s
@@ -165,6 +224,20 @@ class MworSimulator(_MworRig):
                 next_record += record_period
             self.busy_s += time.perf_counter() - busy0
         self.wall_s = time.monotonic() - t0
+
+    def _apply_faults(self, now: float) -> None:
+        """Device faults at a firmware tick: the serial side hangs while a device_silent window is on."""
+        edges = self.faults.edges(now)
+        if not edges:
+            return
+        self.device.responsive = not self.faults.active(now, "device_silent")
+        offset = time.time() - time.monotonic()
+        for window, starting in edges:
+            log.info("device fault %s %s", window.kind, "starts" if starting else "ends")
+            if self.recorder is not None:
+                self.recorder.log("/sim/fault", {"kind": window.kind, "edge": "start" if starting else "end",
+                                                 "plan_t": self.faults.plan_time(now),
+                                                 "params": dict(window.params)}, t=now + offset)
 
     def _record_ground_truth(self) -> None:
         assert self.recorder is not None
@@ -199,6 +272,8 @@ class MworSimulator(_MworRig):
             "compute_real_time_factor": round(sim_time / self.busy_s, 2) if self.busy_s else 0.0,
             "packets_ok": dev.packets_ok, "crc_errors": dev.crc_errors,
             "garbage_bytes": dev.garbage_bytes, "access_errors": dev.access_errors,
+            "ignored_bytes": dev.ignored_bytes, "range_errors": dev.range_errors,
+            "length_errors": dev.length_errors, "instruction_errors": dev.instruction_errors,
         }
 
     def close(self) -> None:

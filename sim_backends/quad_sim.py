@@ -7,7 +7,15 @@ string a companion uses (``udpin:127.0.0.1:14540``) once the autopilot is sendin
 The vehicle is a :class:`~sim_backends.quad.point_mass.PointMassVehicle` (``vehicle="point-mass"``:
 fast, for protocol and mission tests) or the pybullet quadrotor in an indoor world
 (``vehicle="pybullet"``). Ground truth (position, velocity, attitude, mode, armed, collision) is
-recorded to MCAP at ``record_hz`` when ``record`` is given.
+recorded to MCAP at ``record_hz`` when ``record`` is given, with the autopilot's own record
+of what it received and did, each at the time it happened: ``/sim/quad/mode`` (every mode
+change), ``/sim/quad/failsafe``, ``/sim/quad/command`` (every command and its result),
+``/sim/quad/setpoint`` (every offboard setpoint: the sender's ``time_boot_ms`` and whether it
+was applied, accepted, refused or dropped) and ``/sim/fault`` (each device-fault window).
+
+Device faults (``fault_plan``, the ``--fault-plan`` option): see
+:mod:`sim_backends.quad.device_faults`; their t = 0 is the autopilot's first entry into
+OFFBOARD, taken from its own mode log.
 """
 
 from __future__ import annotations
@@ -18,9 +26,11 @@ from pathlib import Path
 from typing import Any
 
 import sim_backends.quad  # noqa: F401  (MAVLink 2 before pymavlink)
+from hil.faults import FaultPlan
 from onboard.runtime.logging import get_logger
 from onboard.runtime.telemetry import TelemetryWriter
 from sim_backends.quad.autopilot import AutopilotConfig, SimulatedAutopilot
+from sim_backends.quad.device_faults import QuadDeviceFaults
 from sim_backends.quad.point_mass import PointMassVehicle
 
 log = get_logger("jetbridge.sim.quad")
@@ -77,7 +87,8 @@ class QuadSimulator:
 
     def __init__(self, mavlink: str = "udpout:127.0.0.1:14540", vehicle: str = "point-mass",
                  world: str = "room", signing_key: bytes | None = None, record: Path | None = None,
-                 record_hz: float = 50.0, params: dict[str, float] | None = None, period_s: float = 0.005) -> None:
+                 record_hz: float = 50.0, params: dict[str, float] | None = None, period_s: float = 0.005,
+                 fault_plan: FaultPlan | None = None) -> None:
         self.connection = companion_connection(mavlink)
         self.mavlink = mavlink
         self.world = world
@@ -91,14 +102,20 @@ class QuadSimulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._started = time.monotonic()
-        self._last_mode: str | None = None
         self._failsafes_logged = 0
         self._run_started: float | None = None
+        self._wall_offset = time.time() - time.monotonic()
+        self.faults = QuadDeviceFaults(fault_plan or FaultPlan(), self._wall_offset)
+        self._logged = {"mode": 0, "command": 0, "setpoint": 0}
+        self._fault_state: list[dict[str, Any]] = self.faults.window_records()
 
     def start(self) -> QuadSimulator:
         self._run_started = time.monotonic()
-        self._thread = threading.Thread(target=self.autopilot.run, args=(self._stop,),
-                                        kwargs={"period": self.period_s}, name="quad-autopilot", daemon=True)
+        pilot = self.autopilot
+        self._thread = threading.Thread(target=pilot.run, args=(self._stop,),
+                                        kwargs={"period": self.period_s,
+                                                "before_step": lambda now: self.faults(now, pilot)},
+                                        name="quad-autopilot", daemon=True)
         self._thread.start()
         return self
 
@@ -123,24 +140,55 @@ class QuadSimulator:
             self._record()
         self._stop.set()
 
+    def _wall(self, monotonic_s: float) -> float:
+        return monotonic_s + self._wall_offset
+
+    def _new(self, name: str, log: Any) -> list[Any]:
+        """The records of an autopilot log not yet written (logs only grow; read on this thread)."""
+        records = list(log)
+        done = self._logged[name]
+        self._logged[name] = len(records)
+        return records[done:]
+
     def _record(self) -> None:
         if self.recorder is None:
             return
+        pilot = self.autopilot
         state = self.vehicle.state()
-        mode = self.autopilot.mode.name
+        mode = pilot.mode.name
         self.recorder.log("/sim/quad/ground_truth", {
             "position_ned": list(state.position), "velocity_ned": list(state.velocity),
             "attitude_rpy": list(state.attitude), "height_above_floor": state.height_above_floor,
-            "landed": state.landed, "collision": state.collision, "armed": self.autopilot.armed, "mode": mode})
-        if mode != self._last_mode:
-            self.recorder.log("/sim/quad/mode", {"mode": mode, "failsafe": self.autopilot.failsafe_active})
-            self._last_mode = mode
-        failsafes = list(self.autopilot.failsafe_log)
+            "landed": state.landed, "collision": state.collision, "armed": pilot.armed, "mode": mode})
+        for record in self._new("mode", pilot.mode_log):
+            self.recorder.log("/sim/quad/mode", {"mode": record.mode.name, "previous": record.previous.name,
+                                                 "reason": record.reason,
+                                                 "failsafe": record.reason.startswith("failsafe")},
+                              t=self._wall(record.time))
+        failsafes = list(pilot.failsafe_log)
         for record in failsafes[self._failsafes_logged:]:
             since = None if record.last_setpoint_time is None else record.time - record.last_setpoint_time
-            self.recorder.log("/sim/quad/failsafe", {"action": record.action, "mode": record.mode.name,
-                                                     "seconds_after_last_setpoint": since})
+            self.recorder.log("/sim/quad/failsafe", {
+                "action": record.action, "mode": record.mode.name, "seconds_after_last_setpoint": since,
+                "last_setpoint_wall": None if record.last_setpoint_time is None
+                else self._wall(record.last_setpoint_time)}, t=self._wall(record.time))
         self._failsafes_logged = len(failsafes)
+        for record in self._new("command", pilot.command_log):
+            self.recorder.log("/sim/quad/command", {
+                "message": record.message, "command": record.command, "result": record.result,
+                "duplicate": record.duplicate, "source": list(record.source)}, t=self._wall(record.time))
+        for record in self._new("setpoint", pilot.setpoint_log):
+            self.recorder.log("/sim/quad/setpoint", {
+                "time_boot_ms": record.time_boot_ms, "outcome": record.outcome,
+                "received_ms": int(record.time * 1000) & 0xFFFF_FFFF}, t=self._wall(record.time))
+        self._record_faults()
+
+    def _record_faults(self) -> None:
+        records = self.faults.window_records()
+        for before, now in zip(self._fault_state, records, strict=True):
+            if now != before:
+                self.recorder.log("/sim/fault", now)
+        self._fault_state = records
 
     def figures(self) -> dict[str, Any]:
         pilot = self.autopilot
@@ -151,13 +199,17 @@ class QuadSimulator:
                 "physics_headroom": (round(timed.simulated_s / timed.compute_s, 1)
                                      if timed.compute_s > 0 else None),
                 "commands": pilot.commands_handled, "setpoints": pilot.setpoints_accepted,
-                "refused_unsigned": pilot.refused_unsigned, "failsafes": len(pilot.failsafe_log)}
+                "refused_unsigned": pilot.refused_unsigned, "failsafes": len(pilot.failsafe_log),
+                "scenario_start_wall": self.faults.scenario_start_wall,
+                "dropped_unresponsive": pilot.dropped_unresponsive, "suppressed_sends": pilot.suppressed_sends}
 
     def close(self) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(2.0)
         self.autopilot.close()
+        self.faults.close(time.time())
         if self.recorder is not None:
+            self._record()
             self.recorder.log("/sim/summary", self.figures())
             self.recorder.close()

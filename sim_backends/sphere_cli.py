@@ -32,6 +32,7 @@ def _start(text: str) -> tuple[float, float]:
 
 def _run_sphere(args: argparse.Namespace) -> int:
     from onboard.runtime.logging import setup_logging
+    from sim_backends.cli import arm_fault_start, load_fault_plan
     from sim_backends.mwor_sim import write_json_atomic
     from sim_backends.sphere_sim import SphereSimConfig, SphereSimulator
 
@@ -39,7 +40,7 @@ def _run_sphere(args: argparse.Namespace) -> int:
     log = logging.getLogger("jetbridge.sim.sphere")
     try:
         config = SphereSimConfig.for_run(fan=args.fan, start=args.start, heading_deg=args.heading)
-        sim = SphereSimulator(config, record=args.record)
+        sim = SphereSimulator(config, record=args.record, fault_plan=load_fault_plan(args.fault_plan))
     except (ValueError, OSError) as exc:
         log.error(str(exc))
         return 2
@@ -49,6 +50,7 @@ def _run_sphere(args: argparse.Namespace) -> int:
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, _on_signal)
+    arm_fault_start(sim.faults, args.fault_epoch)
     try:
         sim.start()
         states = sim.check_answers()
@@ -83,6 +85,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the car's heading at start (deg, counter-clockwise from x; default 0)")
     parser.add_argument("--log-format", choices=("json", "text"), default="json")
     parser.add_argument("--log-level", default="INFO")
+    from sim_backends.cli import add_fault_arguments
+
+    add_fault_arguments(parser)
     parser.set_defaults(func=_run_sphere)
 
 

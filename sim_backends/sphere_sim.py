@@ -21,7 +21,19 @@ grid from the same thread; the controllers run on their own thread
 (``SimulatedMotorControllers.start``). :class:`LockstepSphereSimulator` runs the same rig on a
 ``SimClock`` for in-process tests. Ground truth (ball centre position and velocity, heading, car
 pitch, fan tilt, wheel speeds and setpoints, axis states and errors), the controllers' record of
-the commands they received, axis-state changes and the bus statistics go to MCAP (``record``).
+the commands they received (every Set_Input_Vel too, on ``/sim/canmotor/input_vel``), axis-state
+changes and the bus statistics go to MCAP (``record``).
+
+Device faults (``fault_plan``, a ``hil.faults.FaultPlan``; t = 0 as in
+:class:`sim_backends.mwor_sim.DeviceFaultSchedule`), each edge recorded on ``/sim/fault``:
+
+* ``motor_error`` — at the window's start axis ``node`` (default the first, left) reports ``error``
+  (default 0x20 DRV_FAULT) as the firmware does: Axis_Error in its heartbeat, axis IDLE, closed loop
+  refused until Clear_Errors (the error stays after the window; the daemon must stop both axes);
+* ``sensor_stuck`` — the IMU node keeps sending (counters advance, Status VALID) but repeats the
+  readings of the last sample before the window;
+* ``sensor_noisy`` — zero-mean Gaussian noise of ``sigma`` (rad, default 0.02) on roll, pitch, yaw
+  and fan tilt and of ``rate_sigma`` (rad/s, default 0) on the rates, seeded by the plan's seed.
 """
 
 from __future__ import annotations
@@ -40,12 +52,14 @@ from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 import pybullet as p
 
 from drivers.canmotor import imu as imu_codec
 from drivers.canmotor import protocol
 from drivers.canmotor.errors import ProtocolError
-from drivers.canmotor.protocol import AxisState
+from drivers.canmotor.protocol import AxisError, AxisState
+from hil.faults import NO_FAULT, FaultPlan
 from onboard.runtime.clock import SimClock, WallClock
 from onboard.runtime.telemetry import TelemetryWriter
 from sim_backends.canmotor.controller import (
@@ -55,6 +69,7 @@ from sim_backends.canmotor.controller import (
     SimulatedMotorControllers,
 )
 from sim_backends.canmotor.slcan import SlcanPtyAdapter
+from sim_backends.mwor_sim import DeviceFaultSchedule
 from sim_backends.plant import Pose2D
 from sim_backends.sphere_world import FanConfig, SphereWheelPlant, SphereWorld, SphereWorldConfig, WheelSide
 
@@ -217,18 +232,21 @@ class SimulatedImuNode:
         self.counters: Counter[str] = Counter()
         self.frames_sent = 0
         self._last_tilt: tuple[float, float] | None = None
+        #: Sensor faults: ``stuck`` repeats the last sample; ``noise_sigma`` (rad) and
+        #: ``rate_noise_sigma`` (rad/s) add Gaussian noise drawn from ``rng``.
+        self.stuck = False
+        self.noise_sigma = 0.0
+        self.rate_noise_sigma = 0.0
+        self.rng = np.random.default_rng(0)
+        self._last_sample: dict[str, dict[str, float]] | None = None
 
-    def frames(self, t: float) -> list[can.Message]:
-        """The frames of one sample at time ``t`` (s, for the tilt rate)."""
+    def _sample(self, t: float) -> dict[str, dict[str, float]]:
         world = self.world
         sample = world.imu()
         roll, pitch, yaw = euler_zyx(*(float(v) for v in sample.orientation_wxyz))
-        gyro = [_clip(float(v), 32.767) for v in sample.angular_velocity]
-        out = [
-            self._frame(imu_codec.ORIENTATION, Roll=_clip(roll, 3.1416), Pitch=_clip(pitch, 1.5708),
-                        Yaw=_clip(yaw, 3.1416)),
-            self._frame(imu_codec.RATES, Rate_X=gyro[0], Rate_Y=gyro[1], Rate_Z=gyro[2]),
-        ]
+        gyro = [float(v) for v in sample.angular_velocity]
+        out = {imu_codec.ORIENTATION: {"Roll": roll, "Pitch": pitch, "Yaw": yaw},
+               imu_codec.RATES: {"Rate_X": gyro[0], "Rate_Y": gyro[1], "Rate_Z": gyro[2]}}
         tilt = world.fan_tilt()
         if tilt is not None and world.fan_link is not None:
             hinge = p.getJointState(world.body_id, world.fan_link, physicsClientId=world.client_id)[0]
@@ -236,8 +254,35 @@ class SimulatedImuNode:
             if self._last_tilt is not None and t > self._last_tilt[0]:
                 rate = (tilt - self._last_tilt[1]) / (t - self._last_tilt[0])
             self._last_tilt = (t, tilt)
-            out.append(self._frame(imu_codec.FAN_TILT, Tilt=_clip(tilt, 3.1416), Tilt_Rate=_clip(rate, 32.767),
-                                   Hinge_Angle=_clip(float(hinge), 3.1416)))
+            out[imu_codec.FAN_TILT] = {"Tilt": tilt, "Tilt_Rate": rate, "Hinge_Angle": float(hinge)}
+        return out
+
+    def frames(self, t: float) -> list[can.Message]:
+        """The frames of one sample at time ``t`` (s, for the tilt rate), sensor faults applied."""
+        if self.stuck and self._last_sample is not None:
+            values = {name: dict(v) for name, v in self._last_sample.items()}
+        else:
+            values = self._sample(t)
+            self._last_sample = {name: dict(v) for name, v in values.items()}
+        if self.noise_sigma > 0.0:
+            for name, key in ((imu_codec.ORIENTATION, "Roll"), (imu_codec.ORIENTATION, "Pitch"),
+                              (imu_codec.ORIENTATION, "Yaw"), (imu_codec.FAN_TILT, "Tilt")):
+                if name in values:
+                    values[name][key] += float(self.rng.normal(0.0, self.noise_sigma))
+        if self.rate_noise_sigma > 0.0:
+            for key in ("Rate_X", "Rate_Y", "Rate_Z"):
+                values[imu_codec.RATES][key] += float(self.rng.normal(0.0, self.rate_noise_sigma))
+        o, r = values[imu_codec.ORIENTATION], values[imu_codec.RATES]
+        out = [
+            self._frame(imu_codec.ORIENTATION, Roll=_clip(o["Roll"], 3.1416), Pitch=_clip(o["Pitch"], 1.5708),
+                        Yaw=_clip(o["Yaw"], 3.1416)),
+            self._frame(imu_codec.RATES, **{k: _clip(v, 32.767) for k, v in r.items()}),
+        ]
+        if imu_codec.FAN_TILT in values:
+            f = values[imu_codec.FAN_TILT]
+            out.append(self._frame(imu_codec.FAN_TILT, Tilt=_clip(f["Tilt"], 3.1416),
+                                   Tilt_Rate=_clip(f["Tilt_Rate"], 32.767),
+                                   Hinge_Angle=_clip(f["Hinge_Angle"], 3.1416)))
         return out
 
     def _frame(self, name: str, **signals: float) -> can.Message:
@@ -376,8 +421,9 @@ class _SphereRig:
     """World, bus, controllers, IMU node and monitor, shared by the real-time and lock-step simulators."""
 
     def __init__(self, config: SphereSimConfig | None, clock: WallClock | SimClock, channel: str | None,
-                 record: Path | None) -> None:
+                 record: Path | None, fault_plan: FaultPlan = NO_FAULT) -> None:
         self.config = cfg = config if config is not None else SphereSimConfig()
+        self.faults = DeviceFaultSchedule(fault_plan, {"motor_error", "sensor_stuck", "sensor_noisy"})
         self.clock = clock
         self.channel = channel or f"sphere-{uuid.uuid4().hex[:12]}"
         self.lock = threading.RLock()
@@ -393,6 +439,10 @@ class _SphereRig:
         self.controllers = SimulatedMotorControllers.create(self._bus_ctl, cfg.nodes, config=cfg.controller,
                                                             plants=plants, clock=clock)
         self.imu = SimulatedImuNode(self.world, cfg.imu_base_id)
+        self.imu.rng = np.random.default_rng([fault_plan.seed, 0x1A0])
+        for window in self.faults.plan.windows:
+            if window.kind == "motor_error" and int(window.param("node", cfg.nodes[0])) not in cfg.nodes:
+                raise ValueError(f"fault motor_error: node {window.param('node', 0):g} is not one of {list(cfg.nodes)}")
         self.monitor = BusMonitor(cfg.nodes, cfg.imu_base_id, record=self._record if self.recorder else None,
                                   window_s=cfg.stats_window_s, wall=self._frame_wall())
         self._imu_period = 1.0 / cfg.imu_rate_hz
@@ -416,7 +466,27 @@ class _SphereRig:
         return monotonic_t + (self.clock.wall() - self.clock.now())
 
     # -- per-step work --------------------------------------------------------------------------
+    def _apply_faults(self, t: float) -> None:
+        """Device faults at ``t`` (s, the clock's): window edges switch them, each edge is recorded."""
+        edges = self.faults.edges(t)
+        if not edges:
+            return
+        with self.lock:
+            self.imu.stuck = bool(self.faults.active(t, "sensor_stuck"))
+            noisy = self.faults.active(t, "sensor_noisy")
+            self.imu.noise_sigma = max((w.param("sigma", 0.02) for w in noisy), default=0.0)
+            self.imu.rate_noise_sigma = max((w.param("rate_sigma", 0.0) for w in noisy), default=0.0)
+        for window, starting in edges:
+            if window.kind == "motor_error" and starting:
+                node = int(window.param("node", self.config.nodes[0]))
+                self.controllers[node].inject_error(AxisError(int(window.param("error", int(AxisError.DRV_FAULT)))), t)
+            log.info("device fault %s %s", window.kind, "starts" if starting else "ends")
+            self._record("/sim/fault", {"kind": window.kind, "edge": "start" if starting else "end",
+                                        "plan_t": self.faults.plan_time(t), "params": dict(window.params)},
+                         self.wall_of(t))
+
     def _publish_imu(self, t: float) -> None:
+        self._apply_faults(t)
         with self.lock:
             frames = self.imu.frames(t)
         for msg in frames:  # on the controllers' bus object: the one the simulator reads anyway
@@ -491,7 +561,12 @@ class _SphereRig:
                         break
                     records.append(record)
             for record in reversed(records):
-                if record.name != "Set_Input_Vel":
+                if record.name == "Set_Input_Vel":
+                    self._record("/sim/canmotor/input_vel", {
+                        "node": node, "input_vel": record.signals["Input_Vel"],
+                        "torque_ff": record.signals["Input_Torque_FF"], "accepted": record.accepted,
+                    }, self.wall_of(record.time))
+                else:
                     self._record("/sim/canmotor/command", {
                         "node": node, "name": record.name, "signals": dict(record.signals),
                         "accepted": record.accepted, "note": record.note,
@@ -528,8 +603,8 @@ class SphereSimulator(_SphereRig):
     ``stop()``, ``close()``. ``endpoints()`` is what the endpoints file gets."""
 
     def __init__(self, config: SphereSimConfig | None = None, record: Path | None = None,
-                 channel: str | None = None) -> None:
-        super().__init__(config, WallClock(), channel, record)
+                 channel: str | None = None, fault_plan: FaultPlan = NO_FAULT) -> None:
+        super().__init__(config, WallClock(), channel, record, fault_plan)
         self._bus_adapter = can.Bus(interface="virtual", channel=self.channel, receive_own_messages=False)
         self.adapter = SlcanPtyAdapter(self._bus_adapter)
         self._notifier: can.Notifier | None = None

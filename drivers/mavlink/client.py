@@ -78,7 +78,8 @@ class MavlinkConfig:
     convention: the vehicle's system id, component 191 = onboard computer); heartbeat_hz,
     setpoint_hz: stream rates (Hz; PX4 needs setpoints above 2 Hz, 20 Hz or more is asked);
     command_timeout_s: wait for each COMMAND_ACK (s); command_retries: sends before giving up;
-    link_timeout_s: autopilot heartbeat age that counts as a lost link (s); signing_key_file:
+    link_timeout_s: silence of the autopilot (no message of any kind, heartbeat or telemetry)
+    that counts as a lost link (s); signing_key_file:
     a 32-byte key (file mode 0600) to sign with and to require on what arrives; tlog_path: a
     telemetry log of every message received, in pymavlink's tlog format."""
 
@@ -167,6 +168,7 @@ class MavlinkClient:
         self._send_lock = threading.Lock()
         self._state_lock = threading.Condition()
         self._telemetry: dict[str, Stamped] = {}
+        self._last_from_autopilot = -math.inf
         self._acks: dict[int, tuple[Any, float]] = {}
         self._params: dict[str, tuple[float, float]] = {}
         self._setpoint: Setpoint | None = None
@@ -244,6 +246,8 @@ class MavlinkClient:
         source = (message.get_srcSystem(), message.get_srcComponent())
         from_autopilot = source == (self.config.autopilot_system, self.config.autopilot_component)
         with self._state_lock:
+            if from_autopilot:
+                self._last_from_autopilot = now
             if kind == "COMMAND_ACK":
                 if message.target_system in (0, self.config.system_id) and \
                         message.target_component in (0, self.config.component_id):
@@ -307,8 +311,15 @@ class MavlinkClient:
         beat = self.telemetry("HEARTBEAT")
         return math.inf if beat is None else beat.age()
 
+    def silence_s(self) -> float:
+        """Seconds since the last message of any kind from the autopilot (inf: none yet)."""
+        with self._state_lock:
+            return time.monotonic() - self._last_from_autopilot
+
     def link_alive(self) -> bool:
-        return self.heartbeat_age() < self.config.link_timeout_s
+        """The autopilot was heard within ``link_timeout_s``: heartbeats at 1 Hz alone would make a
+        lossy link look dead after two lost in a row, so every message counts."""
+        return self.silence_s() < self.config.link_timeout_s
 
     def armed(self) -> bool:
         beat = self.telemetry("HEARTBEAT")
@@ -377,7 +388,7 @@ class MavlinkClient:
 
     def require_link(self) -> None:
         if not self.link_alive():
-            raise LinkLostError(f"no autopilot heartbeat for {self.heartbeat_age():.1f} s")
+            raise LinkLostError(f"nothing from the autopilot for {self.silence_s():.1f} s")
 
     # -- commands ----------------------------------------------------------------------------
     def command_long(self, command: int, params: tuple[float, ...] = (), timeout: float | None = None,

@@ -10,7 +10,10 @@ disarm. The DQN policy will choose commands at the same place the script does.
 Every exit path leaves the vehicle landed or in a safe hold: on SIGTERM/SIGINT, a refused
 command or any error in flight it commands AUTO.LAND and waits for the landing (bounded); if
 the link itself is gone, the autopilot's offboard-loss failsafe (COM_OF_LOSS_T,
-COM_OBL_RC_ACT) takes over once the setpoints stop. Every MAVLink message received goes to a
+COM_OBL_RC_ACT) takes over once the setpoints stop. If the autopilot leaves OFFBOARD during the
+script (its failsafe after a lost setpoint stream, or a pilot), the daemon does not take control
+back: it ends the mission (exit 5), commands AUTO.LAND and waits for the landing. Every MAVLink
+message received goes to a
 tlog (pymavlink's format, opened by standard tools); each command's result goes to the MCAP
 telemetry log and the health file.
 """
@@ -109,6 +112,10 @@ class Aborted(Exception):  # noqa: N818  (a control-flow signal, not an error)
     """The mission was asked to stop (signal) before it finished."""
 
 
+class OffboardLostError(MavlinkError):
+    """The autopilot left OFFBOARD during the command script: something else has control."""
+
+
 class QuadMission:
     """Takeoff, the command script, landing; ``abort()`` from any thread ends it safely."""
 
@@ -122,6 +129,7 @@ class QuadMission:
         self.phase = "starting"
         self.hover_height_errors: list[float] = []
         self._abort = threading.Event()
+        self._in_offboard = False
 
     # -- helpers -----------------------------------------------------------------------------
     def abort(self) -> None:
@@ -131,6 +139,11 @@ class QuadMission:
         if self._abort.is_set():
             raise Aborted("stop requested")
         self.client.require_link()
+        if self._in_offboard:
+            mode = self.client.mode()
+            if mode is not Px4Mode.OFFBOARD:
+                raise OffboardLostError(f"the autopilot left OFFBOARD (now {mode.name if mode else 'unknown'}): "
+                                        "its failsafe or a pilot has control")
 
     def _pose(self) -> Pose:
         position = self.client.telemetry("LOCAL_POSITION_NED")
@@ -139,6 +152,10 @@ class QuadMission:
             raise MavlinkError("no position or attitude from the autopilot")
         p = position.value
         return Pose(float(p.x), float(p.y), float(p.z), float(attitude.value.yaw))
+
+    def record_event(self, name: str, **fields: Any) -> None:
+        """Log an event and write it to the telemetry log (``/quad/event``)."""
+        self._event(name, **fields)
 
     def _event(self, name: str, **fields: Any) -> None:
         log.info(name, extra=fields)
@@ -173,6 +190,7 @@ class QuadMission:
         plan_start = Pose(pose.x, pose.y, -cfg.commands.height_m, pose.yaw)
         self._set_phase("switching to offboard")
         self.client.start_offboard(self._setpoint_at_rest(plan_start))
+        self._in_offboard = True
         self._event("offboard", setpoint_hz=cfg.link.setpoint_hz)
         for index, command in enumerate(cfg.flight.commands, 1):
             self._check()
@@ -230,6 +248,7 @@ class QuadMission:
 
     def land(self) -> None:
         """AUTO.LAND, then wait (bounded) for landed and disarmed; the stream stops once landing."""
+        self._in_offboard = False
         self._set_phase("landing")
         self.client.land()
         self.client.stop_setpoint_stream()
@@ -285,7 +304,8 @@ class QuadMission:
 
 def run(config: QuadConfig) -> int:
     """Run the mission; 0 when it completed and landed, 3 no autopilot, 4 a command or parameter not
-    accepted (refused, or unanswered as on a signed link without the key), 1 anything else."""
+    accepted (refused, or unanswered as on a signed link without the key), 5 the autopilot left
+    OFFBOARD during the script (then landed), 1 anything else."""
     try:
         for path in (config.output.tlog, config.output.telemetry, config.output.health):
             if path is not None:
@@ -317,6 +337,10 @@ def run(config: QuadConfig) -> int:
     except AutopilotNotFoundError as exc:
         log.error("flight controller unavailable", extra={"error": str(exc)})
         code = 3
+    except OffboardLostError as exc:
+        log.error("offboard control lost; not taking it back", extra={"error": str(exc), "phase": mission.phase})
+        mission.record_event("offboard lost", error=str(exc))
+        code = 5
     except (CommandError, ParameterError) as exc:
         log.error("the autopilot did not accept a command or parameter",
                   extra={"error": str(exc), "phase": mission.phase})

@@ -412,6 +412,13 @@ class SimulatedMotorController:
         with self._lock:
             return self._run_until(now)
 
+    def inject_error(self, error: AxisError, now: float) -> None:
+        """A device fault at ``now`` (s): the axis reports ``error`` (e.g. DRV_FAULT) as the firmware
+        does for a motor or gate-driver failure: the bits go into Axis_Error (heartbeat) and, when
+        armed, Disarm_Reason; the axis goes IDLE and refuses closed loop until Clear_Errors."""
+        with self._lock:
+            self._fault(AxisError(int(error)), now)
+
     def step(self, now: float | None = None) -> int:
         """With a bus: handle every frame waiting on it, run up to ``now`` (default the clock's
         ``now()``) and send what is due. Returns the number of frames received."""

@@ -343,6 +343,18 @@ class FailsafeRecord:
 
 
 @dataclass(frozen=True, slots=True)
+class SetpointRecord:
+    """A SET_POSITION_TARGET_LOCAL_NED received at ``time`` (s) carrying the sender's
+    ``time_boot_ms``; ``outcome``: "applied" (armed in OFFBOARD: the vehicle flies it), "accepted"
+    (valid, but not flying offboard), "refused" (invalid) or "dropped" (the link was made
+    unresponsive by a fault)."""
+
+    time: float
+    time_boot_ms: int
+    outcome: str
+
+
+@dataclass(frozen=True, slots=True)
 class ParamSetRecord:
     """A PARAM_SET at ``time`` (s): name, requested value, whether stored, and why not."""
 
@@ -414,6 +426,10 @@ class SimulatedAutopilot:
         self.responsive = True
         #: True: the position estimate is invalid (fault injection).
         self.position_fault = False
+        #: Fault injection in what the companion receives (the vehicle is still flown on the
+        #: true state): "DISTANCE_SENSOR" maps the true distance (m) to the reported one,
+        #: "LOCAL_POSITION_NED" maps (x, y, z, vx, vy, vz) (m, m/s) to the reported six.
+        self.telemetry_faults: dict[str, Callable[[Any], Any]] = {}
         #: Battery figures that SYS_STATUS reports (V, %); may be changed at run time.
         self.battery_voltage_v = cfg.battery_voltage_v
         self.battery_remaining_pct = cfg.battery_remaining_pct
@@ -435,6 +451,7 @@ class SimulatedAutopilot:
         self.send_errors = 0
         self.handler_errors = 0
         self.dropped_unresponsive = 0
+        self.suppressed_sends = 0
         self.last_error: str | None = None
 
         # Logs.
@@ -444,6 +461,7 @@ class SimulatedAutopilot:
         self.failsafe_log: deque[FailsafeRecord] = deque(maxlen=cfg.history)
         self.param_log: deque[ParamSetRecord] = deque(maxlen=cfg.history)
         self.statustext_log: deque[StatusTextRecord] = deque(maxlen=cfg.history)
+        self.setpoint_log: deque[SetpointRecord] = deque(maxlen=cfg.history)
         #: Last HEARTBEAT time (s) of each peer (system, component).
         self.peer_heartbeats: dict[tuple[int, int], float] = {}
 
@@ -626,10 +644,11 @@ class SimulatedAutopilot:
             handled += self._dispatch(msg, now)
         return handled
 
-    def run(self, stop: threading.Event, period: float = 0.01, step_plant: bool = True) -> None:
+    def run(self, stop: threading.Event, period: float = 0.01, step_plant: bool = True,
+            before_step: Callable[[float], None] | None = None) -> None:
         """Real-time loop on the calling thread until ``stop`` is set: every ``period`` s step the
-        plant by the elapsed clock time (if ``step_plant``) and then :meth:`step`. Missed periods
-        are skipped, not caught up."""
+        plant by the elapsed clock time (if ``step_plant``), call ``before_step(now)`` (e.g. fault
+        injection, on this thread) and then :meth:`step`. Missed periods are skipped, not caught up."""
         if not (math.isfinite(period) and period > 0.0):
             raise ValueError(f"period must be > 0 s, got {period}")
         last = self.clock.now()
@@ -639,6 +658,8 @@ class SimulatedAutopilot:
             if step_plant and now > last:
                 self.plant.step(now - last)
             last = now
+            if before_step is not None:
+                before_step(now)
             self.step(now)
             deadline += period
             if deadline < now:
@@ -687,6 +708,8 @@ class SimulatedAutopilot:
             self.received[kind] += 1
             if not self.responsive:
                 self.dropped_unresponsive += 1
+                if kind == "SET_POSITION_TARGET_LOCAL_NED":
+                    self.setpoint_log.append(SetpointRecord(now, int(msg.time_boot_ms), "dropped"))
                 return 0
             if kind == "BAD_DATA":
                 self.bad_data += 1
@@ -904,7 +927,10 @@ class SimulatedAutopilot:
         sp = self._decode_setpoint(msg)
         if sp is None:
             self.setpoints_refused += 1
+            self.setpoint_log.append(SetpointRecord(now, int(msg.time_boot_ms), "refused"))
             return
+        applied = self._armed and self._mode == MODE_OFFBOARD
+        self.setpoint_log.append(SetpointRecord(now, int(msg.time_boot_ms), "applied" if applied else "accepted"))
         self.setpoints_accepted += 1
         self._offboard_sp = sp
         self._offboard_sp_raw = (
@@ -1129,6 +1155,7 @@ class SimulatedAutopilot:
     # ================================================================== send side
     def _send(self, msg: Any) -> None:
         if not self.responsive:
+            self.suppressed_sends += 1
             return
         try:
             self.connection.mav.send(msg)
@@ -1207,7 +1234,11 @@ class SimulatedAutopilot:
         if not self.position_valid(now):
             return False
         st = self._state
-        self._send(self.connection.mav.local_position_ned_encode(self._boot_ms(now), *st.position, *st.velocity))
+        values = (*st.position, *st.velocity)
+        fault = self.telemetry_faults.get("LOCAL_POSITION_NED")
+        if fault is not None:
+            values = tuple(float(v) for v in fault(values))
+        self._send(self.connection.mav.local_position_ned_encode(self._boot_ms(now), *values))
         return True
 
     def _send_extended_sys_state(self, _now: float) -> bool:
@@ -1219,6 +1250,9 @@ class SimulatedAutopilot:
     def _send_distance_sensor(self, now: float) -> bool:
         cfg = self.config
         height = self._state.height_above_floor
+        fault = self.telemetry_faults.get("DISTANCE_SENSOR")
+        if fault is not None:
+            height = float(fault(height))
         in_range = cfg.range_min_m <= height <= cfg.range_max_m
         self._send(
             self.connection.mav.distance_sensor_encode(
