@@ -1,0 +1,1 @@
+"""The lane-marking SegNet: a procedural road renderer with exact masks, training and export."""
