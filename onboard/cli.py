@@ -24,6 +24,8 @@ DAEMONS: dict[str, tuple[str, str]] = {
              "script in offboard, landing"),
     "sphere": ("onboard.daemons.sphere", "spherical robot: CAN motor controllers and CAN IMU, fuzzy motion and "
                "balance control on a reference path"),
+    "lanes": ("onboard.daemons.lanes", "lane detection: camera or video → lane geometry, offset, curvature and "
+              "departure warnings per frame"),
 }
 
 
