@@ -277,3 +277,27 @@ def test_calibration_from_arbitrary_json_is_valid_or_a_value_error(data: object)
         except ValueError:
             continue
         assert np.all(np.isfinite(cal.camera_matrix)) and cal.image_size[0] > 0
+
+
+def test_look_ahead_extends_reported_boundaries_beyond_the_trapezoid() -> None:
+    """With look_ahead_m the boundary is sampled past the top view's far edge (y < 0), so its
+    back-projected points reach image rows above the trapezoid's top; without, they stop there."""
+    from dataclasses import replace
+
+    from onboard.perception.lanes.topview import CAMERA_PROFILES, TopView
+
+    base = CAMERA_PROFILES["tusimple"]
+    top_row = base.src[0][1]
+    straight = (0.0, 0.0, 320.0)  # the left boundary of the rectangle, a straight lane
+    near = TopView(replace(base, look_ahead_m=0.0))
+    far = TopView(replace(base, look_ahead_m=20.0))
+    assert far.far_y == pytest.approx(-20.0 / base.ym_per_px)
+    pts_near = near.boundary_image_points(straight, (near.far_y, 720.0))
+    pts_far = far.boundary_image_points(straight, (far.far_y, 720.0))
+    assert pts_near[:, 1].min() == pytest.approx(top_row, abs=1.0)
+    assert pts_far[:, 1].min() < top_row - 20.0
+    # the extension continues the same straight image line towards the vanishing point
+    slope = np.polyfit(pts_near[:, 1], pts_near[:, 0], 1)
+    assert np.allclose(np.polyval(slope, pts_far[:, 1]), pts_far[:, 0], atol=0.5)
+    with pytest.raises(ValueError, match="look_ahead_m"):
+        replace(base, look_ahead_m=-1.0)

@@ -331,7 +331,7 @@ class RansacLaneDetector:
         )
 
     def _boundary(self, coeffs: Coefficients, inliers: int, points: int) -> LaneBoundary:
-        image_points = self.topview.boundary_image_points(coeffs, (0.0, self.bottom_y))
+        image_points = self.topview.boundary_image_points(coeffs, (self.topview.far_y, self.bottom_y), count=96)
         inside = (image_points[:, 0] >= 0) & (image_points[:, 0] <= WORK_WIDTH - 1)
         return LaneBoundary(
             coefficients=tuple(float(v) for v in coeffs),  # type: ignore[arg-type]

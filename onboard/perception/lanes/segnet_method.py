@@ -321,7 +321,7 @@ class SegnetLaneDetector:
                   side_total: int) -> LaneBoundary | None:
         if fit is None:
             return None
-        image_points = self.topview.boundary_image_points(fit, (0.0, self.bottom_y))
+        image_points = self.topview.boundary_image_points(fit, (self.topview.far_y, self.bottom_y), count=96)
         inside = (image_points[:, 0] >= 0) & (image_points[:, 0] <= WORK_WIDTH - 1)
         inliers = pixels.count if pixels is not None else 0
         return LaneBoundary(coefficients=fit, image_points=image_points[inside], inliers=inliers,

@@ -40,6 +40,11 @@ class TopViewConfig:
     xm_per_px, ym_per_px: metres per top-view pixel across (x) and along (y) the road.
     roi_bottom_y: working-frame row (px) below which the image shows the vehicle itself; rows at
         and below it are left out of the region of interest.
+    look_ahead_m: how far (m) beyond the top view's far edge the reported boundaries reach, by
+        extrapolating each fitted polynomial; 0 keeps them to the region the features came from.
+        TuSimple labels run nearly to the horizon, far above any usable trapezoid, so the
+        ``tusimple`` profile reports 20 m further (a straight or gently curved road ahead is assumed
+        there; no feature supports that part).
     """
 
     src: tuple[Point, Point, Point, Point]
@@ -48,6 +53,7 @@ class TopViewConfig:
     xm_per_px: float = 3.7 / 640.0
     ym_per_px: float = 12.0 / 340.0
     roi_bottom_y: float = float(WORK_HEIGHT)
+    look_ahead_m: float = 0.0
 
     def __post_init__(self) -> None:
         src = np.asarray(self.src, dtype=float)
@@ -60,6 +66,8 @@ class TopViewConfig:
             raise ValueError(f"TopViewConfig: size must be positive, got {self.size}")
         if not (self.xm_per_px > 0 and self.ym_per_px > 0):
             raise ValueError("TopViewConfig: xm_per_px and ym_per_px must be positive")
+        if not (0.0 <= self.look_ahead_m < 200.0):
+            raise ValueError(f"TopViewConfig: look_ahead_m must be in [0, 200) m, got {self.look_ahead_m!r}")
         for name, quad in (("src", src), ("dst", dst)):
             # corners must go round the quadrilateral without crossing (convex, one orientation)
             edges = np.roll(quad, -1, axis=0) - quad
@@ -84,6 +92,7 @@ CAMERA_PROFILES: dict[str, TopViewConfig] = {
     "tusimple": TopViewConfig(
         src=((577.1, 300.0), (735.2, 300.0), (1217.5, 720.0), (96.6, 720.0)),
         ym_per_px=12.0 / 232.0,
+        look_ahead_m=20.0,
     ),
 }
 
@@ -107,6 +116,11 @@ class TopView:
         dst = np.asarray(config.dst, dtype=np.float32)
         self.to_top_matrix = cv2.getPerspectiveTransform(src, dst)
         self.to_image_matrix = np.linalg.inv(self.to_top_matrix)
+
+    @property
+    def far_y(self) -> float:
+        """Top-view y (px) up to which boundaries are reported: 0, or beyond it by look_ahead_m."""
+        return -self.config.look_ahead_m / self.config.ym_per_px
 
     @property
     def size(self) -> tuple[int, int]:
