@@ -22,8 +22,9 @@ sends the simulator SIGUSR1. The catalogue and what each fault cell asserts:
   simulator's record of received writes and applied goals); the daemon declares the link lost; the
   device receives velocity commands again within ``recovery_limit_s`` of the window's end; from
   ``settle_s`` after it the daemon's own tracking error is back below ``recovered_limit_m`` and the
-  true error below ``recovered_truth_limit_m`` (the daemon re-anchors its odometry on reconnect, so
-  the wheels' motion during the outage stays as an offset of about 0.15 m at the default speed).
+  true error below ``recovered_truth_limit_m`` (on reconnect the daemon's odometry counts the wheels'
+  motion during the outage, bounded by what the last command could have driven before the
+  firmware stopped it).
 * ``serial-bit-errors`` (one bit flipped in 2·10⁻⁴ of the bytes, both ways) and
   ``serial-byte-loss`` (10⁻⁴ of the bytes dropped and as many random bytes inserted): zero
   corrupted velocity commands applied (every cmd_velocity WRITE the device accepted equals one the
@@ -90,7 +91,7 @@ class MworRunSpec:
     recovery_limit_s: float = 1.5
     settle_s: float = 4.0
     recovered_limit_m: float = 0.05
-    recovered_truth_limit_m: float = 0.25
+    recovered_truth_limit_m: float = 0.05
     fault_rms_limit_m: float = 0.03
     fault_max_limit_m: float = 0.08
     min_commands_checked: int = 100
@@ -376,8 +377,8 @@ def judge_faults(spec: MworRunSpec, sim_log: dict[str, list], daemon_log: dict[s
                    spec.max_limit_m, "<=", "before the window"),
             Figure("max_position_error_after_recovery", float(np.max(after)) if len(after) else None, "m",
                    spec.recovered_truth_limit_m, "<=", f"ground truth, from {spec.settle_s:g} s after the window's "
-                   "end: tracking error plus the odometry's offset (the wheel motion during the outage is not "
-                   "counted: the daemon re-anchors its odometry on reconnect)"),
+                   "end: tracking error plus the odometry's error (the wheels' motion during the outage is "
+                   "counted on reconnect)"),
             Figure("tracking_error_after_recovery", float(np.max(own_after)) if len(own_after) else None, "m",
                    spec.recovered_limit_m, "<=", f"daemon's own position error vs. the reference, from "
                    f"{spec.settle_s:g} s after the window's end (tracking resumed)"),

@@ -52,3 +52,20 @@ def test_rejects_bad_readings() -> None:
     odo = WheelImuOdometry(GEOM)
     with pytest.raises(ValueError):
         odo.update(np.array([0, 0, math.nan, 0]), 0.0)
+
+
+def test_resync_with_a_bound_counts_the_motion_during_an_outage() -> None:
+    """A step within the bridge bound is integrated; one beyond it is an encoder reset."""
+    odo = WheelImuOdometry(GEOM)
+    odo.update(np.zeros(4), 0.0)
+    odo.resync(max_bridge_step=1.5)
+    p = odo.update(np.full(4, 1.0), 0.0)  # 1 rad on every wheel: straight ahead by r · 1 rad
+    assert p[0] == pytest.approx(GEOM.wheel_radius * 1.0) and odo.skipped_steps == 0
+    odo.resync(max_bridge_step=0.5)
+    p = odo.update(np.full(4, 2.0), 0.0)  # 1 rad again, now beyond the bound: skipped
+    assert p[0] == pytest.approx(GEOM.wheel_radius * 1.0) and odo.skipped_steps == 1
+    odo.resync()  # without a bound the next reading only re-anchors
+    p = odo.update(np.full(4, 2.5), 0.0)
+    assert p[0] == pytest.approx(GEOM.wheel_radius * 1.0)
+    with pytest.raises(ValueError, match="max_bridge_step"):
+        odo.resync(max_bridge_step=math.nan)

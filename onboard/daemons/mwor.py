@@ -146,6 +146,7 @@ class MworDaemon:
         self._t_start: float | None = None
         self._reference = Reference(np.zeros(3), np.zeros(3))
         self._last_step: float | None = None
+        self._last_read_at: float | None = None
         self._last_reconnect = -math.inf
         self._errors_sq_sum = 0.0
         self._errors_n = 0
@@ -172,6 +173,7 @@ class MworDaemon:
         io_read = time.perf_counter() - io_start
         self.failures = 0
         self.state_reads += 1
+        self._last_read_at = now
         if self._t_start is None:
             self._t_start = now + self.config.trajectory.start_delay_s
         try:  # a reading that passed the CRC can still be implausible (NaN from a faulty IMU)
@@ -250,12 +252,20 @@ class MworDaemon:
             return
         self.link_up = True
         self.failures = 0
-        self.odometry.resync()
+        self.odometry.resync(self._outage_wheel_bound(now))
         self.controller.reset()
         self._last_step = None
         log.info("OpenCR link restored; tracking resumes", extra={"port": self.config.opencr.port})
         if self.telemetry is not None:
             self.telemetry.log("/mwor/event", {"event": "link_restored"})
+
+    def _outage_wheel_bound(self, now: float) -> float:
+        """Most a wheel can have turned (rad) since the last good reading: the board drives the
+        last command until its 500 ms heartbeat rule stops it, so no more than 1.5 × the last
+        commanded wheel speed for min(outage, 1 s), plus 0.05 rad of encoder noise."""
+        outage = math.inf if self._last_read_at is None else max(0.0, now - self._last_read_at)
+        speed = 0.0 if self.last_command is None else float(np.max(np.abs(self.last_command.wheel_speeds)))
+        return 1.5 * speed * min(outage, 1.0) + 0.05
 
     def _best_effort_stop(self) -> None:
         with contextlib.suppress(OpenCRError):

@@ -47,6 +47,7 @@ class WheelImuOdometry:
         self._pose = np.array(start, dtype=np.float64)
         self._last_wheels: Vector | None = None
         self._yaw_offset: float | None = None
+        self._bridge_step: float | None = None
         self.skipped_steps = 0
 
     @property
@@ -59,10 +60,21 @@ class WheelImuOdometry:
         self._last_wheels = None
         self._yaw_offset = None
 
-    def resync(self) -> None:
-        """Forget the last wheel reading (e.g. after a link loss) but keep the pose and heading
-        reference; the next reading only re-anchors the encoders."""
-        self._last_wheels = None
+    def resync(self, max_bridge_step: float | None = None) -> None:
+        """After a link loss: keep the pose and heading reference.
+
+        Without ``max_bridge_step`` the last wheel reading is forgotten and the next one only
+        re-anchors the encoders (the motion during the outage is lost). With it (rad), the next
+        reading is integrated against the last one from before the outage when no wheel moved
+        more than ``max_bridge_step``, so motion while the link was down is counted; a larger
+        jump is taken as an encoder reset (a rebooted board) and skipped.
+        """
+        if max_bridge_step is None:
+            self._last_wheels = None
+        else:
+            if not (math.isfinite(max_bridge_step) and max_bridge_step >= 0.0):
+                raise ValueError(f"max_bridge_step must be finite and >= 0 rad, got {max_bridge_step!r}")
+            self._bridge_step = float(max_bridge_step)
 
     def update(self, wheel_positions: Vector, imu_yaw: float) -> Vector:
         """Add one reading: the four wheel angles (rad, unwrapped) and the IMU yaw (rad)."""
@@ -74,7 +86,9 @@ class WheelImuOdometry:
         theta_new = _wrap(imu_yaw + self._yaw_offset)
         if self._last_wheels is not None:
             step = wheels - self._last_wheels
-            if np.max(np.abs(step)) > self.config.max_wheel_step:
+            limit = self.config.max_wheel_step if self._bridge_step is None else self._bridge_step
+            self._bridge_step = None
+            if np.max(np.abs(step)) > limit:
                 self.skipped_steps += 1
             else:
                 dx_body, dy_body, _ = self._forward @ step
