@@ -539,15 +539,16 @@ def _fault_windows_wall(spec: SphereRunSpec, sim: dict[str, list], relay_windows
     if t0_wall is not None:
         for w in relay_windows:
             if w.get("start_s") is not None:
-                end = w.get("end_s")
-                out.append({**w, "start": t0_wall + w["start_s"],
-                            "end": end_wall if end is None else min(end_wall, t0_wall + end)})
+                start, end = t0_wall + w["start_s"], w.get("end_s")
+                # a window still open when the record ends closes there (never before it began)
+                out.append({**w, "start": start,
+                            "end": max(start, end_wall if end is None else min(end_wall, t0_wall + end))})
     for r in sim.get("/sim/fault", []):
         if r.payload["edge"] == "start":
-            out.append({"kind": r.payload["kind"], "start": r.t, "end": end_wall})
+            out.append({"kind": r.payload["kind"], "start": r.t, "end": max(r.t, end_wall)})
         else:
             for w in reversed(out):
-                if w["kind"] == r.payload["kind"] and w["end"] == end_wall:
+                if w["kind"] == r.payload["kind"] and w["end"] == max(w["start"], end_wall):
                     w["end"] = r.t
                     break
     return out
@@ -725,7 +726,7 @@ def run_cell(out_dir: Path, spec: SphereRunSpec, progress: Callable[[str], None]
         if spec.fault.windows:
             sim_log, daemon_log = _topics(out_dir / "sim.mcap"), _topics(out_dir / "daemon.mcap")
             windows = _fault_windows_wall(spec, sim_log, relay_stats["windows"] if relay_stats else [], t0_wall,
-                                          float(series["t_wall"][-1]) if len(series["t_wall"]) else time.time())
+                                          time.time())  # every process has stopped: windows still open end now
             axis0 = float(series["t_wall"][0] - series["t"][0])
             spans = write_faults_json(out_dir, windows, axis0)
             figures = _fault_limits(spec, figures) + judge_faults(spec, sim_log, daemon_log, windows, relay_stats,

@@ -111,6 +111,15 @@ def test_faults_json_is_on_the_cells_time_axis(tmp_path: Path) -> None:
         {"kind": "unplug", "start_s": 5.0, "end_s": 7.0, "discarded": 12}]
 
 
+def test_sphere_fault_windows_never_end_before_they_start() -> None:
+    """A window still open when the record ends closes there, and never before its own start."""
+    spec = sphere_run.cell_spec("line-centre-motion", "can-bus-off", fault_params={"start_s": 2.0,
+                                                                                   "duration_s": 1.0})
+    relay = [{"kind": "bus_off", "start_s": 2.0, "end_s": 3.0}, {"kind": "bus_off", "start_s": 5.0, "end_s": None}]
+    windows = sphere_run._fault_windows_wall(spec, {}, relay, t0_wall=100.0, end_wall=104.0)
+    assert [(w["start"], w["end"]) for w in windows] == [(102.0, 103.0), (105.0, 105.0)]
+
+
 # ------------------------------------------------------------------------------ end to end
 def _figures(result) -> dict:
     assert result.error is None, result.error
@@ -151,6 +160,8 @@ def test_sphere_can_loss_cell_disarms_within_the_watchdog(tmp_path: Path) -> Non
     assert result.passed, result.failures()
     for node in (0, 1):
         assert 0.495 <= figures[f"watchdog_disarm_node{node}"].value <= 0.55
+    for window in json.loads((tmp_path / spec.name / "faults.json").read_text()):
+        assert window["end_s"] >= window["start_s"]
 
 
 @pytest.mark.slow
