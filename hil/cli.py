@@ -6,6 +6,7 @@ Also runnable as ``python -m hil.cli COMMAND …``.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import time
@@ -97,6 +98,11 @@ def _run(args: argparse.Namespace) -> int:
     if args.resume is not None and not args.resume.is_dir():
         print(f"error: --resume {args.resume}: no such run folder", file=sys.stderr)
         return EXIT_USAGE
+    cores = len(os.sched_getaffinity(0))
+    if not args.cluster and (args.jobs or 1) * 2 > cores:
+        print(f"warning: --jobs {args.jobs} on {cores} cores: each cell keeps a simulator and a daemon busy, so "
+              "their loops may be descheduled and timing figures (tracking error, reaction times) suffer; "
+              f"--jobs {max(1, cores // 2)} keeps them honest", file=sys.stderr)
     out = args.out or args.resume or Path("hil-results") / time.strftime("%Y%m%d-%H%M%S")
     become_subreaper()
     _interrupt_on_signals()

@@ -443,11 +443,12 @@ criteria = { watchdog_disarm_node0 = { max = 0.55 } }
 """
 
 
-@pytest.mark.slow
 @pytest.mark.hil
 def test_real_matrix_end_to_end_all_three_robots(tmp_path: Path) -> None:
+    """One fault cell per robot through the runner, as `jetbridge hil run` does (about 45 s);
+    one job at a time so a 2-core CI machine does not deschedule the control loops."""
     matrix = _matrix(tmp_path, REAL_MATRIX)
-    run = run_matrix(matrix, tmp_path / "run", jobs=2, progress_bar=False)
+    run = run_matrix(matrix, tmp_path / "run", jobs=1, progress_bar=False)
     failures = {r.cell.name: r.result.failures() for r in run.records if not r.result.passed}
     assert run.passed, failures
     assert {r.cell.robot for r in run.records} == {"mwor", "quad", "sphere"}
