@@ -26,6 +26,7 @@ import numpy as np
 
 from onboard.perception.lanes.calibration import CameraCalibration, Undistorter
 from onboard.perception.lanes.curvature import lane_width_m, lateral_offset_m, radius_of_curvature_m
+from onboard.perception.lanes.drawing import draw_lane_frame
 from onboard.perception.lanes.sliding_windows import (
     BoundaryPixels,
     SlidingWindowConfig,
@@ -340,29 +341,7 @@ class SegnetLaneDetector:
     # -- drawing --------------------------------------------------------------------------
     def draw(self, image_rgb: np.ndarray, frame: LaneFrame) -> np.ndarray:
         """Working frame with the lane area (green, semi-transparent), the boundaries and the figures."""
-        work = self.working_frame(image_rgb).copy()
-        if frame.left is not None and frame.right is not None:
-            overlay = work.copy()
-            left = self.topview.boundary_image_points(frame.left.coefficients, (0.0, self.bottom_y))
-            right = self.topview.boundary_image_points(frame.right.coefficients, (0.0, self.bottom_y))
-            polygon = np.vstack([left, right[::-1]])
-            cv2.fillPoly(overlay, [np.round(polygon).astype(np.int32)], (0, 200, 0))
-            work = cv2.addWeighted(overlay, 0.35, work, 0.65, 0.0)
-        for boundary, colour in ((frame.left, (255, 40, 40)), (frame.right, (40, 120, 255))):
-            if boundary is not None and len(boundary.image_points) >= 2:
-                cv2.polylines(work, [np.round(boundary.image_points).astype(np.int32)], False, colour, 6)
-        for boundary in frame.neighbours:
-            cv2.polylines(work, [np.round(boundary.image_points).astype(np.int32)], False, (255, 220, 0), 3)
-        lines = []
-        if frame.radius_m is not None:
-            lines.append("radius: straight" if math.isinf(frame.radius_m) else f"radius {frame.radius_m:,.0f} m")
-        if frame.offset_m is not None:
-            side = "right" if frame.offset_m > 0 else "left"
-            lines.append(f"offset {abs(frame.offset_m):.2f} m {side} of centre")
-        lines.append(f"confidence {frame.confidence:.2f}")
-        for i, text in enumerate(lines):
-            cv2.putText(work, text, (30, 50 + 45 * i), cv2.FONT_HERSHEY_SIMPLEX, 1.2, (255, 255, 255), 3, cv2.LINE_AA)
-        return work
+        return draw_lane_frame(self.working_frame(image_rgb), frame, self.topview, self.bottom_y)
 
     def draw_mask(self, image_rgb: np.ndarray, alpha: float = 0.6) -> np.ndarray:
         """Working frame with the thresholded lane-marking mask in magenta (to inspect the network)."""
