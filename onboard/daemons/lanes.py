@@ -40,7 +40,7 @@ import numpy as np
 from onboard.perception.lanes.departure import DepartureState
 from onboard.perception.lanes.pipeline import LanePipeline, LaneResult, LanesConfig, LanesSetupError, frame_record
 from onboard.runtime.config import bounded
-from onboard.runtime.daemon import daemon_main
+from onboard.runtime.daemon import daemon_main, module_cli
 from onboard.runtime.health import HealthReporter
 from onboard.runtime.jsonutil import to_jsonable
 from onboard.runtime.logging import get_logger
@@ -475,19 +475,7 @@ def main(config_path: str | Path, *, log_format: str = "json", log_level: str = 
                        log_level=log_level)
 
 
-def _cli(argv: list[str] | None = None) -> int:
-    """``python -m onboard.daemons.lanes --config FILE`` (the same as ``jetbridge daemon lanes``)."""
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m onboard.daemons.lanes", description=__doc__.splitlines()[0])
-    parser.add_argument("--config", required=True, metavar="FILE", help="daemon configuration (TOML)")
-    parser.add_argument("--log-format", choices=("json", "text"), default="json")
-    parser.add_argument("--log-level", default="INFO")
-    args = parser.parse_args(argv)
-    return main(args.config, log_format=args.log_format, log_level=args.log_level)
-
-
 if __name__ == "__main__":
     import sys
 
-    sys.exit(_cli())
+    sys.exit(module_cli("onboard.daemons.lanes", __doc__.splitlines()[0], main))

@@ -73,7 +73,7 @@ from onboard.control.two_wheel import TwoWheelGeometry
 from onboard.navigation.sphere_odometry import SphereOdometry
 from onboard.runtime.clock import Clock, WallClock
 from onboard.runtime.config import bounded
-from onboard.runtime.daemon import daemon_main
+from onboard.runtime.daemon import daemon_main, module_cli
 from onboard.runtime.health import HealthReporter
 from onboard.runtime.logging import get_logger
 from onboard.runtime.loop import FixedRateLoop, LoopStats, LoopTick
@@ -666,19 +666,7 @@ def main(config_path: str | Path, *, log_format: str = "json", log_level: str = 
     return daemon_main(config_path, SphereConfig, run, "jetbridge.sphere", log_format=log_format, log_level=log_level)
 
 
-def _cli(argv: list[str] | None = None) -> int:
-    """``python -m onboard.daemons.sphere --config FILE`` (the same as ``jetbridge daemon sphere``)."""
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m onboard.daemons.sphere", description=__doc__.splitlines()[0])
-    parser.add_argument("--config", required=True, metavar="FILE", help="daemon configuration (TOML)")
-    parser.add_argument("--log-format", choices=("json", "text"), default="json")
-    parser.add_argument("--log-level", default="INFO")
-    args = parser.parse_args(argv)
-    return main(args.config, log_format=args.log_format, log_level=args.log_level)
-
-
 if __name__ == "__main__":
     import sys
 
-    sys.exit(_cli())
+    sys.exit(module_cli("onboard.daemons.sphere", __doc__.splitlines()[0], main))

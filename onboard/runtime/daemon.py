@@ -26,3 +26,16 @@ def daemon_main(config_path: str | Path, config_type: type[ConfigT], run: Callab
         logging.getLogger(logger_name).error(str(exc))
         return 2
     return run(config)
+
+
+def module_cli(module: str, description: str, main: Callable[..., int], argv: list[str] | None = None) -> int:
+    """``python -m MODULE --config FILE [--log-format] [--log-level]``: a daemon run as a module,
+    the same as ``jetbridge daemon NAME``; returns main's exit code."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog=f"python -m {module}", description=description)
+    parser.add_argument("--config", required=True, metavar="FILE", help="daemon configuration (TOML)")
+    parser.add_argument("--log-format", choices=("json", "text"), default="json")
+    parser.add_argument("--log-level", default="INFO")
+    args = parser.parse_args(argv)
+    return int(main(args.config, log_format=args.log_format, log_level=args.log_level))
