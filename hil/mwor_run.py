@@ -29,7 +29,9 @@ sends the simulator SIGUSR1. The catalogue and what each fault cell asserts:
   ``serial-byte-loss`` (10⁻⁴ of the bytes dropped and as many random bytes inserted): zero
   corrupted velocity commands applied (every cmd_velocity WRITE the device accepted equals one the
   daemon sent, after the driver's clamping and ×100 rounding); tracking within the looser
-  ``fault_rms_limit_m`` / ``fault_max_limit_m``; the relay really corrupted bytes.
+  ``fault_rms_limit_m`` / ``fault_max_limit_m``, the maximum judged outside the link losses the
+  daemon may declare during a burst of damage (it stops the wheels; the bound resumes ``settle_s``
+  after the link is back, and every loss must be followed by the link coming back); the relay really corrupted bytes.
 * ``serial-delay`` (2 ms + up to 1 ms each way): tracking within the normal limits, no link loss,
   the added latency measured.
 
@@ -334,6 +336,16 @@ def fault_windows_wall(spec: MworRunSpec, sim_log: dict[str, list], relay_window
     return out
 
 
+def outside_link_losses(t: np.ndarray, lost_t: list[float], restored_t: list[float], settle_s: float) -> np.ndarray:
+    """Mask of the samples at times t (s) outside every declared link loss: from a link_lost time to
+    settle_s after the first link_restored that follows it (to the end when the link never came back)."""
+    keep = np.ones(len(t), dtype=bool)
+    for lost in lost_t:
+        back = next((r for r in sorted(restored_t) if r >= lost), math.inf)
+        keep &= ~((t >= lost) & (t < back + settle_s))
+    return keep
+
+
 def judge_faults(spec: MworRunSpec, sim_log: dict[str, list], daemon_log: dict[str, list],
                  series: dict[str, np.ndarray], windows: list[dict[str, Any]],
                  relay_stats: dict[str, Any] | None) -> list[Figure]:
@@ -391,7 +403,19 @@ def judge_faults(spec: MworRunSpec, sim_log: dict[str, list], daemon_log: dict[s
         if relay_stats is not None:
             hit = sum(relay_stats[d].get(k, 0) for d in ("to_device", "to_host")
                       for k in ("flipped", "dropped", "inserted"))
+        # A burst of damaged packets can make the daemon declare the link lost (its safe reaction: the
+        # wheels stop while the reference runs on), so the tracking bound holds outside those episodes:
+        # from each link_lost event to settle_s after the next link_restored.
+        events = daemon_log.get("/mwor/event", [])
+        lost_t = [r.t for r in events if r.payload.get("event") == "link_lost"]
+        restored_t = [r.t for r in events if r.payload.get("event") == "link_restored"]
+        outside = outside_link_losses(t_wall, lost_t, restored_t, spec.settle_s)
         figures += [
+            Figure("max_position_error_outside_link_losses", float(np.max(err[outside])) if outside.any() else None,
+                   "m", spec.fault_max_limit_m, "<=", "ground truth, leaving out each declared link loss until "
+                   f"{spec.settle_s:g} s after the link came back"),
+            Figure("link_losses_recovered", float(len(restored_t) >= len(lost_t)), "", 1.0, ">=",
+                   "every link loss the daemon declared was followed by the link coming back"),
             Figure("corrupted_commands_applied", float(corrupted_commands(applied, sent)), "", 0.0, "<=",
                    "velocity WRITEs the device applied that the daemon never sent"),
             Figure("velocity_commands_checked", float(len(applied)), "", float(spec.min_commands_checked), ">=",
@@ -419,7 +443,7 @@ def _fault_limits(spec: MworRunSpec, figures: list[Figure]) -> list[Figure]:
             if f.name == "rms_position_error":
                 f = replace(f, limit=spec.fault_rms_limit_m)
             elif f.name == "max_position_error":
-                f = replace(f, limit=spec.fault_max_limit_m)
+                f = replace(f, limit=None, description=f.description + " (whole run, link-loss episodes included)")
             elif f.name in ("rms_heading_error", "device_crc_errors", "link_losses"):
                 f = replace(f, limit=None)
         out.append(f)

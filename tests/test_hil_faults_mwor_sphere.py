@@ -172,3 +172,12 @@ def test_mwor_bit_error_cell_applies_no_corrupted_command(tmp_path: Path) -> Non
     assert result.passed, result.failures()
     assert figures["corrupted_commands_applied"].value == 0
     assert figures["bytes_corrupted"].value >= 1
+
+
+def test_tracking_bound_leaves_out_declared_link_losses() -> None:
+    t = np.arange(0.0, 20.0, 1.0)
+    keep = mwor_run.outside_link_losses(t, lost_t=[5.0], restored_t=[7.0], settle_s=4.0)
+    assert list(t[~keep]) == [5.0, 6.0, 7.0, 8.0, 9.0, 10.0]
+    never_back = mwor_run.outside_link_losses(t, lost_t=[15.0], restored_t=[7.0], settle_s=4.0)
+    assert list(t[~never_back]) == [15.0, 16.0, 17.0, 18.0, 19.0]
+    assert mwor_run.outside_link_losses(t, [], [], 4.0).all()
