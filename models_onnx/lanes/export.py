@@ -24,7 +24,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-import torch
 
 from models_onnx.lanes.render import RenderSettings
 from models_onnx.lanes.train import (
@@ -36,19 +35,15 @@ from models_onnx.lanes.train import (
     render_validation_set,
     score_lane_probabilities,
 )
-from models_onnx.manifest_io import MANIFEST_PATH, source_commit, write_entry
+from models_onnx.manifest_io import MANIFEST_PATH, write_entry
 from models_onnx.segnet.export import (
-    INPUT_NAME,
-    OPSET,
-    OUTPUT_NAME,
     check_parity,
     export_onnx,
     load_checkpoint,
-    run_dir_record,
     save_parity_file,
+    segnet_entry,
 )
-from models_onnx.segnet.model import SegNet, parameter_count
-from onboard.perception.segmentation import Preprocessing
+from models_onnx.segnet.model import SegNet
 from onboard.perception.segmenter import Segmenter
 from onboard.runtime.bench_models import BenchSettings, LatencyStats, bench_model, machine_info
 from onboard.runtime.models import LoadedModel, Manifest, SessionConfig, load_model
@@ -63,42 +58,21 @@ def highway_frames_root() -> Path:
 
 def build_entry(name: str, model: SegNet, checkpoint: dict[str, Any], checkpoint_path: Path,
                 parity: dict[str, float], file_name: str) -> dict[str, Any]:
-    config = model.config
-    spec = Preprocessing(config.input_height, config.input_width)
-    return {
-        "file": file_name,
-        "opset": OPSET,
-        "task": "semantic_segmentation",
-        "precision": "fp32",
-        "inputs": [{"name": INPUT_NAME, "shape": [1, 3, config.input_height, config.input_width],
-                    "dtype": "float32"}],
-        "outputs": [{"name": OUTPUT_NAME, "shape": [1, config.num_classes, config.input_height,
-                                                    config.input_width], "dtype": "float32"}],
-        "preprocessing": spec.as_dict(),
-        "postprocessing": "pixel-wise softmax in the graph; the lane_marking probability resized bilinearly to "
-                          "the 1280×720 working frame and thresholded (SegnetLaneConfig.threshold)",
-        "class_names": list(CLASS_NAMES),
-        "palette_rgb": [list(c) for c in PALETTE_RGB],
-        "architecture": {"family": "SegNet (max-pooling indices carried to the decoder's unpooling)",
-                         **config.as_dict(), "channels": list(config.channels), "convs_per_stage": list(config.convs),
-                         "parameters": parameter_count(model)},
-        "training": {
+    """The manifest entry of the lane-marking SegNet."""
+    return segnet_entry(
+        name, model, checkpoint, checkpoint_path, parity, file_name,
+        postprocessing="pixel-wise softmax in the graph; the lane_marking probability resized bilinearly to "
+                       "the 1280×720 working frame and thresholded (SegnetLaneConfig.threshold)",
+        labels={"class_names": list(CLASS_NAMES), "palette_rgb": [list(c) for c in PALETTE_RGB]},
+        training={
             "data": "procedurally rendered roads with exact lane-marking masks (models_onnx.lanes.render): straight "
                     "and curved, 2-4 lanes, dashed/solid/double/dotted, white and yellow, shadows, glare, night, "
                     "cars, barriers; a pool re-rendered in part every epoch",
             "classes": "background, lane_marking; cross-entropy with median-frequency weights to the power "
                        f"{checkpoint.get('train', {}).get('balance_power')}",
             "selection": "best rendered-val F1 of the lane class over the epochs (TuSimple not used for selection)",
-            "best_epoch": checkpoint["state"]["best_epoch"],
-            **run_dir_record(checkpoint_path),
-            "settings": checkpoint.get("train", {}),
-            "machine": f"{platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}",
-            "commit": source_commit(),
         },
-        "parity": {"max_abs_difference": parity["max_abs_difference"],
-                   "argmax_agreement": parity["argmax_agreement"], "file": f"parity/{name}.npz"},
-        "data_licence": DATA_LICENCE,
-    }
+        data_licence=DATA_LICENCE)
 
 
 def onnx_predictor(model: LoadedModel) -> Callable[[np.ndarray], np.ndarray]:

@@ -83,8 +83,12 @@ def run_dir_record(checkpoint_path: Path) -> dict[str, Any]:
     return record
 
 
-def build_entry(name: str, model: SegNet, checkpoint: dict[str, Any], checkpoint_path: Path,
-                parity: dict[str, float], file_name: str) -> dict[str, Any]:
+def segnet_entry(name: str, model: SegNet, checkpoint: dict[str, Any], checkpoint_path: Path,
+                 parity: dict[str, float], file_name: str, *, postprocessing: str,
+                 labels: dict[str, Any], training: dict[str, Any], data_licence: str) -> dict[str, Any]:
+    """The manifest entry of an exported SegNet: graph signature, preprocessing, architecture,
+    training record (``training``: data, selection… in front of the run's own record), parity.
+    ``labels``: class names, palette and the like, placed after the postprocessing."""
     config = model.config
     spec = Preprocessing(config.input_height, config.input_width)
     return {
@@ -97,16 +101,13 @@ def build_entry(name: str, model: SegNet, checkpoint: dict[str, Any], checkpoint
         "outputs": [{"name": OUTPUT_NAME, "shape": [1, config.num_classes, config.input_height,
                                                     config.input_width], "dtype": "float32"}],
         "preprocessing": spec.as_dict(),
-        "postprocessing": "pixel-wise softmax in the graph; probabilities resized bilinearly to the image, arg-max",
-        "class_names": list(camvid.CLASS_NAMES),
-        "palette_rgb": [list(c) for c in camvid.PALETTE_RGB],
-        "ignore_label": camvid.VOID,
+        "postprocessing": postprocessing,
+        **labels,
         "architecture": {"family": "SegNet (max-pooling indices carried to the decoder's unpooling)",
                          **config.as_dict(), "channels": list(config.channels), "convs_per_stage": list(config.convs),
                          "parameters": parameter_count(model)},
         "training": {
-            "data": "CamVid train (367 images), 11 classes, void ignored; median-frequency class weights",
-            "selection": "best val mIoU over the run's val passes",
+            **training,
             "best_epoch": checkpoint["state"]["best_epoch"],
             **run_dir_record(checkpoint_path),
             "settings": checkpoint.get("train", {}),
@@ -115,8 +116,21 @@ def build_entry(name: str, model: SegNet, checkpoint: dict[str, Any], checkpoint
         },
         "parity": {"max_abs_difference": parity["max_abs_difference"],
                    "argmax_agreement": parity["argmax_agreement"], "file": f"parity/{name}.npz"},
-        "data_licence": camvid.LICENCE,
+        "data_licence": data_licence,
     }
+
+
+def build_entry(name: str, model: SegNet, checkpoint: dict[str, Any], checkpoint_path: Path,
+                parity: dict[str, float], file_name: str) -> dict[str, Any]:
+    """The manifest entry of a CamVid SegNet."""
+    return segnet_entry(
+        name, model, checkpoint, checkpoint_path, parity, file_name,
+        postprocessing="pixel-wise softmax in the graph; probabilities resized bilinearly to the image, arg-max",
+        labels={"class_names": list(camvid.CLASS_NAMES), "palette_rgb": [list(c) for c in camvid.PALETTE_RGB],
+                "ignore_label": camvid.VOID},
+        training={"data": "CamVid train (367 images), 11 classes, void ignored; median-frequency class weights",
+                  "selection": "best val mIoU over the run's val passes"},
+        data_licence=camvid.LICENCE)
 
 
 def main(argv: list[str] | None = None) -> int:
