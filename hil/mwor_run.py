@@ -13,7 +13,7 @@ Fault cells (``FAULT_NAMES``; ``cell_spec`` builds them): a :class:`hil.proxies.
 between the daemon and the simulator's pty carries the link faults (the daemon's config names the
 relay's stable path), the simulator applies the device faults (``--fault-plan``). The scenario's
 start (the plan's t = 0) is the moment the daemon's trajectory begins: the cell waits for the
-daemon's "running" health plus the trajectory's start delay, then starts the relay's clock and
+daemon's "active" health plus the trajectory's start delay, then starts the relay's clock and
 sends the simulator SIGUSR1. The catalogue and what each fault cell asserts:
 
 * ``serial-unplug`` (USB unplugged 2 s mid-run) and ``device-silent`` (the board's serial side
@@ -56,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from drivers.opencr import control_table as ct
-from hil.faults import DEVICE_FAULTS, LINK_FAULTS, NO_FAULT, FaultPlan, FaultWindow
+from faults.plans import DEVICE_FAULTS, LINK_FAULTS, NO_FAULT, FaultPlan, FaultWindow
 from hil.process import (
     ManagedProcess,
     ProcessFailedError,
@@ -559,7 +559,7 @@ def run_cell(out_dir: Path, spec: MworRunSpec, progress=print) -> CellResult:
         daemon = ManagedProcess("daemon", [*cmd, "daemon", "mwor", "--config", str(config_path)],
                                 out_dir / "daemon.log")
         health_path = out_dir / "health.json"
-        wait_for_health_state(health_path, "running", (sim, daemon), spec.startup_timeout_s)
+        wait_for_health_state(health_path, "active", (sim, daemon), spec.startup_timeout_s)
         progress(f"[{spec.name}] daemon tracking {spec.trajectory} for {spec.duration_s:.0f} s")
         started = time.monotonic()
         if spec.fault.windows:  # the plan's t = 0: the trajectory's start

@@ -63,7 +63,7 @@ from typing import Any
 import numpy as np
 
 from drivers.mavlink.signing import write_signing_key
-from hil.faults import DEVICE_FAULTS, NO_FAULT, FaultPlan, FaultWindow
+from faults.plans import DEVICE_FAULTS, NO_FAULT, FaultPlan, FaultWindow
 from hil.mwor_run import jetbridge_command
 from hil.process import (
     ManagedProcess,
@@ -636,7 +636,7 @@ def _wait_for_landed(path: Path, procs: tuple[ManagedProcess, ...], timeout: flo
 def _wait_for_offboard_flight(health_path: Path, procs: tuple[ManagedProcess, ...], timeout: float,
                               index: int = 1) -> None:
     """Until the daemon reports command ``index`` of its script (it flies in OFFBOARD)."""
-    wait_for_health_state(health_path, "running", procs, timeout)
+    wait_for_health_state(health_path, "active", procs, timeout)
     deadline = time.monotonic() + timeout
     while not str(read_json(health_path).get("phase", "")).startswith(f"command {index}/"):
         check_alive(*procs)

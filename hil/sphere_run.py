@@ -77,7 +77,7 @@ from typing import Any
 import numpy as np
 
 from drivers.canmotor.protocol import AxisError, AxisState
-from hil.faults import DEVICE_FAULTS, LINK_FAULTS, NO_FAULT, FaultPlan
+from faults.plans import DEVICE_FAULTS, LINK_FAULTS, NO_FAULT, FaultPlan
 from hil.mwor_run import FaultSpec, jetbridge_command, shade, write_faults_json
 from hil.process import ManagedProcess, ProcessFailedError, check_alive, read_json, stop_all, wait_for_endpoints
 from hil.proxies.can_relay import SlcanRelay

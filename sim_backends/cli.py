@@ -18,8 +18,8 @@ from types import FrameType
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from hil.faults import FaultPlan
-    from sim_backends.mwor_sim import DeviceFaultSchedule
+    from faults.clock import DeviceFaultSchedule
+    from faults.plans import FaultPlan
 
 if importlib.util.find_spec("pybullet") is None:  # the `sim` extra is not installed
     raise ImportError("the simulators need the 'sim' extra (pip install 'jetbridge[sim]')")
@@ -61,8 +61,8 @@ def _run_mwor(args: argparse.Namespace) -> int:
 
 
 def load_fault_plan(path: Path | None) -> FaultPlan:
-    """The plan in ``path`` (``hil.faults`` JSON), or the empty plan; ValueError naming the file."""
-    from hil.faults import NO_FAULT, FaultPlan
+    """The plan in ``path`` (``faults.plans`` JSON), or the empty plan; ValueError naming the file."""
+    from faults.plans import NO_FAULT, FaultPlan
 
     return NO_FAULT if path is None else FaultPlan.load(path)
 
@@ -83,7 +83,7 @@ def arm_fault_start(schedule: DeviceFaultSchedule, epoch: float | None) -> None:
 def add_fault_arguments(parser: argparse.ArgumentParser) -> None:
     """``--fault-plan FILE`` and ``--fault-epoch S`` (device faults; the plan's time origin)."""
     parser.add_argument("--fault-plan", type=Path, metavar="FILE",
-                        help="device faults to inject (hil.faults FaultPlan JSON); times count from the scenario's "
+                        help="device faults to inject (faults.plans FaultPlan JSON); times count from the scenario's "
                         "start: SIGUSR1 (sent by the HIL harness when the daemon starts its mission) or --fault-epoch")
     parser.add_argument("--fault-epoch", type=float, metavar="UNIX_S",
                         help="the scenario's start as wall-clock time (s since the epoch) instead of SIGUSR1")
@@ -108,7 +108,7 @@ def _run_quad(args: argparse.Namespace) -> int:
             params[name.strip()] = float(value)
         plan = None
         if args.fault_plan is not None:
-            from hil.faults import DEVICE_FAULTS, FaultPlan
+            from faults.plans import DEVICE_FAULTS, FaultPlan
 
             plan = FaultPlan.load(args.fault_plan).only(DEVICE_FAULTS)
         sim = QuadSimulator(mavlink=args.mavlink, vehicle=args.vehicle, world=args.world, signing_key=key,

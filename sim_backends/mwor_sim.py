@@ -6,7 +6,7 @@ goals, sensor refresh) runs on the physics thread under the endpoint's lock. Gro
 the device's own record of what it received and applied go to an MCAP file (``--record``),
 which the HIL harness judges a run by.
 
-Device faults (``fault_plan``, a ``hil.faults.FaultPlan``; see :class:`DeviceFaultSchedule` for
+Device faults (``fault_plan``, a ``faults.plans.FaultPlan``; see :class:`DeviceFaultSchedule` for
 its time origin): ``device_silent`` — the board's serial side hangs for the window: it reads and
 answers nothing (the firmware's tick keeps running, so its 500 ms heartbeat rule stops the
 wheels). Each window's start and end go to ``/sim/fault`` in the record.
@@ -26,7 +26,8 @@ from typing import TYPE_CHECKING
 
 import serial
 
-from hil.faults import NO_FAULT, FaultPlan, FaultWindow
+from faults.clock import DeviceFaultSchedule
+from faults.plans import NO_FAULT, FaultPlan
 from onboard.runtime.telemetry import TelemetryWriter
 from sim_backends.mecanum_world import MecanumWorld, MecanumWorldConfig
 from sim_backends.opencr.device import SimulatedOpenCR
@@ -56,57 +57,6 @@ def write_json_atomic(path: Path, data: dict) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     tmp.write_text(json.dumps(data, indent=2))
     os.replace(tmp, path)
-
-
-class DeviceFaultSchedule:
-    """The device faults of a plan on the simulator's monotonic clock.
-
-    The plan's t = 0 is the scenario's start, which the simulator learns from the harness:
-    :meth:`start_at` with a monotonic time (the CLI calls it on SIGUSR1, sent by the harness at the
-    moment the daemon starts its mission) or :meth:`start_at_epoch` with a wall-clock time (UNIX s,
-    ``--fault-epoch``). Until then no fault is active. :meth:`edges` returns each window's start
-    and end once, as the time passes them.
-    """
-
-    def __init__(self, plan: FaultPlan, kinds: frozenset[str] | set[str]) -> None:
-        self.plan = plan.only(kinds)
-        self.t0: float | None = None
-        self._started: set[int] = set()
-        self._ended: set[int] = set()
-        #: (kind, "start"/"end", plan time s, monotonic s) of every edge passed.
-        self.log: list[tuple[str, str, float, float]] = []
-
-    def start_at(self, t0_monotonic: float) -> None:
-        self.t0 = float(t0_monotonic)
-
-    def start_at_epoch(self, epoch_s: float) -> None:
-        self.t0 = float(epoch_s) - (time.time() - time.monotonic())
-
-    def plan_time(self, now: float) -> float | None:
-        return None if self.t0 is None else now - self.t0
-
-    def active(self, now: float, kind: str | None = None) -> list[FaultWindow]:
-        t = self.plan_time(now)
-        if t is None:
-            return []
-        return self.plan.active(t, None if kind is None else (kind,))
-
-    def edges(self, now: float) -> list[tuple[FaultWindow, bool]]:
-        """(window, starting) for every window edge passed since the last call."""
-        t = self.plan_time(now)
-        if t is None:
-            return []
-        out = []
-        for i, w in enumerate(self.plan.windows):
-            if i not in self._started and t >= w.start_s:
-                self._started.add(i)
-                out.append((w, True))
-                self.log.append((w.kind, "start", t, now))
-            if i in self._started and i not in self._ended and t >= w.end_s:
-                self._ended.add(i)
-                out.append((w, False))
-                self.log.append((w.kind, "end", t, now))
-        return out
 
 
 class _MworRig:

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import sim_backends.quad  # noqa: F401  (MAVLink 2 before pymavlink)
-from hil.faults import FaultPlan
+from faults.plans import FaultPlan
 from onboard.runtime.logging import get_logger
 from onboard.runtime.telemetry import TelemetryWriter
 from sim_backends.quad.autopilot import AutopilotConfig, SimulatedAutopilot

@@ -24,7 +24,7 @@ pitch, fan tilt, wheel speeds and setpoints, axis states and errors), the contro
 the commands they received (every Set_Input_Vel too, on ``/sim/canmotor/input_vel``), axis-state
 changes and the bus statistics go to MCAP (``record``).
 
-Device faults (``fault_plan``, a ``hil.faults.FaultPlan``; t = 0 as in
+Device faults (``fault_plan``, a ``faults.plans.FaultPlan``; t = 0 as in
 :class:`sim_backends.mwor_sim.DeviceFaultSchedule`), each edge recorded on ``/sim/fault``:
 
 * ``motor_error`` — at the window's start axis ``node`` (default the first, left) reports ``error``
@@ -59,7 +59,8 @@ from drivers.canmotor import imu as imu_codec
 from drivers.canmotor import protocol
 from drivers.canmotor.errors import ProtocolError
 from drivers.canmotor.protocol import AxisError, AxisState
-from hil.faults import NO_FAULT, FaultPlan
+from faults.clock import DeviceFaultSchedule
+from faults.plans import NO_FAULT, FaultPlan
 from onboard.runtime.clock import SimClock, WallClock
 from onboard.runtime.telemetry import TelemetryWriter
 from sim_backends.canmotor.controller import (
@@ -69,7 +70,6 @@ from sim_backends.canmotor.controller import (
     SimulatedMotorControllers,
 )
 from sim_backends.canmotor.slcan import SlcanPtyAdapter
-from sim_backends.mwor_sim import DeviceFaultSchedule
 from sim_backends.plant import Pose2D
 from sim_backends.sphere_world import FanConfig, SphereWheelPlant, SphereWorld, SphereWorldConfig, WheelSide
 

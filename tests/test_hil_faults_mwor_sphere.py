@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from faults.plans import NO_FAULT
 from hil import mwor_run, sphere_run
-from hil.faults import NO_FAULT
 from hil.mwor_run import (
     corrupted_commands,
     first_at_or_after,

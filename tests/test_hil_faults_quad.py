@@ -12,7 +12,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from hil.faults import FaultPlan, FaultWindow
+from faults.plans import FaultPlan, FaultWindow
 from hil.quad_run import (
     FAULT_NAMES,
     SCENARIO_NAMES,

@@ -71,7 +71,7 @@ def _driving(tmp_path: Path) -> Iterator[tuple[ManagedProcess, ManagedProcess]]:
     daemon = _start_daemon(tmp_path, endpoints["opencr"],
                            TrajectoryConfig(kind="line", duration=20.0, start_delay_s=0.0, speed=0.2))
     try:
-        wait_for_health_state(tmp_path / "health.json", "running", (sim, daemon), 30.0)
+        wait_for_health_state(tmp_path / "health.json", "active", (sim, daemon), 30.0)
         yield sim, daemon
     finally:
         daemon.terminate()
@@ -107,7 +107,7 @@ def test_sigterm_stops_the_wheels_and_exits_zero(tmp_path: Path) -> None:
                 if r.topic == "/sim/opencr/command" and "cmd_velocity_linear_x" in r.payload["values"]]
     assert any(c["cmd_velocity_linear_x"] > 0 for c in commands)
     assert commands[-1]["cmd_velocity_linear_x"] == 0 and commands[-1]["cmd_velocity_linear_y"] == 0
-    assert read_json(tmp_path / "health.json")["state"] == "stopped"
+    assert read_json(tmp_path / "health.json")["state"] == "finalized"
 
 
 def test_short_hil_run_passes_and_writes_its_reports(tmp_path: Path) -> None:

@@ -21,7 +21,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.faults import FaultPlan, FaultWindow
+from faults.plans import FaultPlan, FaultWindow
 from hil.proxies.can_relay import (
     NON_HEX_LETTERS,
     SlcanLineSplitter,

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hil.faults import NO_FAULT, FaultPlan, FaultWindow
+from faults.plans import NO_FAULT, FaultPlan, FaultWindow
 from hil.proxies.udp_relay import MAX_DATAGRAM, UdpRelay, windows_on_axis
 
 HEADER = struct.Struct("<Id")  # sequence number, send time (monotonic s)

@@ -326,7 +326,7 @@ def test_daemon_runs_a_video_file_to_its_end(tmp_path: Path, highway_video: Path
     topics = [rec.topic for rec in read_telemetry(config.output.telemetry)]  # type: ignore[arg-type]
     assert topics.count("/lanes/frame") == 8 and "/lanes/summary" in topics
     health = json.loads(config.output.health.read_text())  # type: ignore[union-attr]
-    assert health["state"] == "stopped" and health["frames"] == 8 and health["method"] == "ransac"
+    assert health["state"] == "finalized" and health["frames"] == 8 and health["method"] == "ransac"
     assert _video_frame_count(config.output.overlay_video) == 8  # type: ignore[arg-type]
 
 
@@ -399,7 +399,7 @@ def test_daemon_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
     assert proc.returncode == 0, err
     assert "signal received" in err
     health = json.loads((out / "health.json").read_text())
-    assert health["state"] == "stopped" and 2 <= health["frames"] < 20
+    assert health["state"] == "finalized" and 2 <= health["frames"] < 20
     assert "/lanes/summary" in [r.topic for r in read_telemetry(out / "lanes.mcap")]
 
 

@@ -51,7 +51,7 @@ def test_square_mission_lands_and_logs(autopilot, tmp_path: Path) -> None:
     state = vehicle.state()
     assert state.landed and not pilot.armed
     health = json.loads((tmp_path / "health.json").read_text())
-    assert health["state"] == "stopped" and health["commands_done"] == 5
+    assert health["state"] == "finalized" and health["commands_done"] == 5
     assert health["position_error_max_m"] < 0.1 and health["height_error_max_m"] < 0.1
     assert health["setpoint_rate_hz"] > 20.0
     tlog = mavutil.mavlink_connection(str(tmp_path / "flight.tlog"))

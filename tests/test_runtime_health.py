@@ -18,14 +18,14 @@ def test_publishes_at_most_every_period_and_on_state_change(tmp_path: Path) -> N
     path = tmp_path / "run" / "health.json"
     hr = HealthReporter(path, period=1.0, clock=clk)
     line = hr.maybe_publish()
-    assert line is not None and line.startswith("starting uptime=0.0s")
-    assert json.loads(path.read_text())["state"] == "starting"
+    assert line is not None and line.startswith("configuring uptime=0.0s")
+    assert json.loads(path.read_text())["state"] == "configuring"
 
-    hr.update(state="running", rate_hz=100.0, overruns=np.int64(0))
+    hr.update(state="active", rate_hz=100.0, overruns=np.int64(0))
     clk.advance(0.25)
     assert hr.maybe_publish() is not None  # state change: at once
     doc = json.loads(path.read_text())
-    assert doc["state"] == "running" and doc["rate_hz"] == 100.0 and doc["overruns"] == 0
+    assert doc["state"] == "active" and doc["rate_hz"] == 100.0 and doc["overruns"] == 0
     assert doc["time"] == 1000.25 and doc["uptime_s"] == 0.25
     assert doc["pid"] == os.getpid() and doc["seq"] == 2
 
@@ -49,7 +49,7 @@ def test_publishes_at_most_every_period_and_on_state_change(tmp_path: Path) -> N
 
 def test_no_path_gives_summary_only_and_bad_state() -> None:
     hr = HealthReporter(None, clock=SimClock())
-    hr.update(state="running", temp_c=41.25)
-    assert hr.maybe_publish() == "running uptime=0.0s temp_c=41.25"
+    hr.update(state="active", temp_c=41.25)
+    assert hr.maybe_publish() == "active uptime=0.0s temp_c=41.25"
     with pytest.raises(ValueError):
         hr.set_state("happy")  # type: ignore[arg-type]

@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from hil.faults import FaultPlan, FaultWindow
+from faults.plans import FaultPlan, FaultWindow
 from hil.proxies.pty_relay import TO_DEVICE, TO_HOST, PtyRelay, check_rate, delay_of
 from sim_backends.canmotor.slcan import BELL, SlcanError, SlcanFrame, parse_line
 

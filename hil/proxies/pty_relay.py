@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.faults import FaultPlan, FaultWindow
+from faults.plans import FaultPlan, FaultWindow
 
 #: Bytes from the daemon towards the simulated device.
 TO_DEVICE = 1

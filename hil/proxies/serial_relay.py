@@ -1,6 +1,6 @@
 """Serial fault proxy: a relay on the serial line between a daemon and a simulated device.
 
-Fault kinds (``hil.faults`` windows; parameter ``direction`` as in :mod:`hil.proxies.pty_relay`):
+Fault kinds (``faults.plans`` windows; parameter ``direction`` as in :mod:`hil.proxies.pty_relay`):
 
 * ``bit_errors`` — ``rate``: probability per byte that the byte is hit; a hit byte has one bit,
   chosen uniformly among its 8, flipped (so the bit error rate is ``rate`` / 8 per bit).
@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.faults import FaultPlan, FaultWindow
+from faults.plans import FaultPlan, FaultWindow
 from hil.proxies.pty_relay import TO_DEVICE, TO_HOST, PtyRelay, check_rate, delay_of
 
 SERIAL_FAULTS = frozenset({"bit_errors", "drop_bytes", "insert_bytes", "delay", "unplug"})

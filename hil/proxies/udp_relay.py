@@ -45,7 +45,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from hil.faults import FaultPlan, FaultWindow
+from faults.plans import FaultPlan, FaultWindow
 
 UDP_FAULTS = frozenset({"loss", "delay", "duplicate", "reorder", "partition"})
 DIRECTIONS = ("forward", "back")

@@ -16,7 +16,7 @@ confidence, departure state, offset rate, TTLC, stage times, dropped-frame count
 JSON line in ``output.jsonl``, an overlay video (``output.overlay_video``), and ``/lanes/departure``
 at every change of the warning. The health file carries frames, drops, the processing rate,
 the latency (p50/p95 of the last frames) and the warning. SIGTERM/SIGINT stop it cleanly (outputs
-closed, health "stopped"). Exit codes: 0 stopped by a signal or at the end of the video, 1 an
+closed, health "finalized"). Exit codes: 0 stopped by a signal or at the end of the video, 1 an
 unexpected exception, 2 configuration, outputs or pipeline set-up, 3 the source cannot be opened
 or stops delivering frames.
 """
@@ -325,12 +325,12 @@ class LanesDaemon:
     def _publish(self) -> None:
         if self.health is None:
             return
-        self.health.update(state="running", **self.summary())
+        self.health.update(state="active", **self.summary())
         line = self.health.maybe_publish()
         if line is not None:
             log.info(line)
 
-    def close(self, state: Literal["stopped", "fault"]) -> dict[str, Any]:
+    def close(self, state: Literal["finalized", "fault"]) -> dict[str, Any]:
         if self._video is not None:
             self._video.release()
             self._video = None
@@ -380,7 +380,7 @@ def run(config: LanesDaemonConfig, pipeline: LanePipeline | None = None) -> int:
         log.error(f"cannot write the daemon's outputs: {exc}", extra={"error": str(exc)})
         return 2
     health = HealthReporter(config.output.health, period=config.output.health_period_s)
-    health.update(state="starting")
+    health.update(state="configuring")
     health.maybe_publish(force=True)
 
     def finish(code: int, error: str | None = None) -> int:
@@ -421,7 +421,7 @@ def run(config: LanesDaemonConfig, pipeline: LanePipeline | None = None) -> int:
         daemon.stop_requested = True
 
     previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    code, state = 0, "stopped"
+    code, state = 0, "finalized"
     log.info("running", extra={"endpoint": src.endpoint, "live": src.live, "fps": fps,
                                "method": pipeline.method, "camera": config.lanes.camera})
     if telemetry is not None:

@@ -309,7 +309,7 @@ class MworDaemon:
         if self.telemetry is not None:
             self.telemetry.log("/mwor/event", {"event": "stopped", **summary})
         if self.health is not None:
-            self.health.update(state="stopped", **summary)
+            self.health.update(state="finalized", **summary)
             self.health.maybe_publish(force=True)
         self.client.close()
 
@@ -374,7 +374,7 @@ class MworDaemon:
         else:
             phase = f"done ({self.config.safety.when_done})"
         self.health.update(
-            state="running" if self.link_up else "fault",
+            state="active" if self.link_up else "fault",
             phase=phase,
             link="up" if self.link_up else "lost",
             last_error=self.last_error,
@@ -411,7 +411,7 @@ def run(config: MworConfig, clock: Clock | None = None) -> int:
     previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     code = 0
     try:
-        health.update(state="starting")
+        health.update(state="configuring")
         health.maybe_publish(force=True)
         daemon.start()
         log.info("tracking", extra={"trajectory": config.trajectory.kind, "rate_hz": config.control.rate_hz})

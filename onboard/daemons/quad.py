@@ -165,7 +165,7 @@ class QuadMission:
     def _set_phase(self, phase: str) -> None:
         self.phase = phase
         if self.health is not None:
-            self.health.update(state="running", phase=phase, link="up" if self.client.link_alive() else "lost",
+            self.health.update(state="active", phase=phase, link="up" if self.client.link_alive() else "lost",
                                commands_done=len(self.results))
             self.health.maybe_publish(force=True)
 
@@ -357,7 +357,7 @@ def run(config: QuadConfig) -> int:
         if telemetry is not None:
             telemetry.log("/quad/summary", summary)
             telemetry.close()
-        health.update(state="stopped", **summary)
+        health.update(state="finalized", **summary)
         health.maybe_publish(force=True)
         client.close()
         for s, handler in previous.items():

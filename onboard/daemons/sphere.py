@@ -385,7 +385,7 @@ class SphereDaemon:
             self.telemetry.log("/sphere/event", {"event": "stopped", **summary})
             self.telemetry.log("/sphere/summary", summary)
         if self.health is not None:
-            self.health.update(state="fault" if self.fault else "stopped", **summary)
+            self.health.update(state="fault" if self.fault else "finalized", **summary)
             self.health.maybe_publish(force=True)
 
     # --- the control step ----------------------------------------------------------------------
@@ -582,7 +582,7 @@ class SphereDaemon:
     def _publish(self, now: float) -> None:
         if self.health is None:
             return
-        state = "fault" if self.fault else "running"
+        state = "fault" if self.fault else "active"
         self.health.update(
             state=state, phase=self.phase, last_error=self.last_error,
             path_progress_m=round(self._s, 3), cross_track_m=round(self._cross, 4),
@@ -605,7 +605,7 @@ def run(config: SphereConfig, clock: Clock | None = None) -> int:
         log.error("cannot write the daemon's outputs", extra={"error": str(exc)})
         return 2
     health = HealthReporter(config.output.health, period=config.output.health_period_s, clock=clock)
-    health.update(state="starting")
+    health.update(state="configuring")
     health.maybe_publish(force=True)
     try:
         client, receiver = open_client(config, clock)

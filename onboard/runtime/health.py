@@ -1,6 +1,7 @@
 """Health file of a daemon: a small JSON document replaced atomically, read by supervisors.
 
-Content: ``state`` ("starting", "running", "stopping", "stopped", "fault"), ``time`` (UNIX s),
+Content: ``state`` (the daemon's lifecycle state, one vocabulary for every daemon: "configuring",
+"inactive", "active", "safe", "deactivating", "finalized", "fault"; see :data:`HEALTH_STATES`), ``time`` (UNIX s),
 ``uptime_s`` (s since the reporter was made), ``pid``, ``seq`` (publication count) and the fields
 given to ``update``. Written at most every ``period`` s, except that a change of state is
 published at the next ``maybe_publish`` call at once, so a fault is never delayed.
@@ -16,8 +17,19 @@ from typing import Any, Literal
 from onboard.runtime.clock import Clock, WallClock
 from onboard.runtime.jsonutil import to_jsonable
 
-HealthState = Literal["starting", "running", "stopping", "stopped", "fault"]
-_STATES = frozenset(("starting", "running", "stopping", "stopped", "fault"))
+HealthState = Literal["configuring", "inactive", "active", "safe", "deactivating", "finalized", "fault"]
+#: The lifecycle states a health file may carry, with their meaning. A supervisor (systemd, the HIL
+#: harness) waits for "active" for every daemon.
+HEALTH_STATES: dict[str, str] = {
+    "configuring": "reading the configuration, opening the links",
+    "inactive": "configured, links open, not yet driving",
+    "active": "the control loop runs and commands the robot",
+    "safe": "stopped driving on purpose (a lost link, a stale sensor, a device error); the robot held safe",
+    "deactivating": "stopping: the robot is being brought to rest",
+    "finalized": "stopped cleanly",
+    "fault": "stopped on an error",
+}
+_STATES = frozenset(HEALTH_STATES)
 
 
 def _short(v: Any) -> str:
@@ -38,7 +50,7 @@ class HealthReporter:
         self.path = None if path is None else Path(path)
         self.period = period
         self.clock: Clock = clock if clock is not None else WallClock()
-        self.state: HealthState = "starting"
+        self.state: HealthState = "configuring"
         self.fields: dict[str, Any] = {}
         self.seq = 0
         self._t_start = self.clock.now()

@@ -29,7 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from hil.faults import FaultPlan, FaultWindow
+from faults.plans import FaultPlan, FaultWindow
 
 SUPPORTED_DEVICE_FAULTS = frozenset({"device_silent", "sensor_stuck", "sensor_noisy"})
 SENSOR_RANGE = 0

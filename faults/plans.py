@@ -2,7 +2,8 @@
 
 A plan is a list of time windows measured from the start of the scenario (s). Link faults are
 applied by the proxies in ``hil.proxies``; device faults by the simulators, which receive the
-plan as a JSON file. Every random choice a fault makes comes from a generator seeded by the
+plan as a JSON file; host faults (``cpu_load``) by the harness on the machine that runs the
+daemon. Every random choice a fault makes comes from a generator seeded by the
 plan's seed, so a cell repeats exactly.
 """
 
@@ -23,8 +24,11 @@ LINK_FAULTS = frozenset({
     # CAN relay (frames)
     "frame_loss", "error_frames", "bus_off",
 })
-DEVICE_FAULTS = frozenset({"device_silent", "motor_error", "sensor_stuck", "sensor_noisy"})
-FAULT_KINDS = LINK_FAULTS | DEVICE_FAULTS
+DEVICE_FAULTS = frozenset({"device_silent", "motor_error", "sensor_stuck", "sensor_noisy",
+                           # the robot's body held in place while everything else runs
+                           "body_stuck"})
+HOST_FAULTS = frozenset({"cpu_load"})
+FAULT_KINDS = LINK_FAULTS | DEVICE_FAULTS | HOST_FAULTS
 
 
 @dataclass(frozen=True)
