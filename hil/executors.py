@@ -85,7 +85,8 @@ def result_to_dict(result: CellResult, cell_dir: Path) -> dict[str, Any]:
              for p in result.plots]
     return {"name": result.name, "robot": result.robot, "scenario": result.scenario, "fault": result.fault,
             "figures": [asdict(f) for f in result.figures], "plots": plots, "logs": dict(result.logs),
-            "error": result.error, "duration_s": result.duration_s}
+            "error": result.error, "duration_s": result.duration_s, "expect": result.expect,
+            "expect_failed": list(result.expect_failed), "control": result.control}
 
 
 def result_from_dict(data: Mapping[str, Any], cell_dir: Path) -> CellResult:
@@ -93,7 +94,9 @@ def result_from_dict(data: Mapping[str, Any], cell_dir: Path) -> CellResult:
     return CellResult(name=data["name"], robot=data["robot"], scenario=data["scenario"],
                       fault=data.get("fault", "none"), figures=[Figure(**f) for f in data.get("figures", [])],
                       plots=[cell_dir / p for p in data.get("plots", [])], logs=dict(data.get("logs", {})),
-                      error=data.get("error"), duration_s=float(data.get("duration_s", 0.0)))
+                      error=data.get("error"), duration_s=float(data.get("duration_s", 0.0)),
+                      expect=data.get("expect", "pass"), expect_failed=tuple(data.get("expect_failed", ())),
+                      control=data.get("control", "none"))
 
 
 # ----------------------------------------------------------------------------------------- the worker
@@ -102,7 +105,8 @@ def result_from_dict(data: Mapping[str, Any], cell_dir: Path) -> CellResult:
 def _worker_main(cell_dir: Path) -> int:
     """Entry of the worker process: run the cell described by ``cell_dir/cell-task.json``."""
     from hil.cli_common import stop_processes_on_signals
-    from hil.matrix import Cell, robot_api
+    from hil.engine import load_harness, register_harness, run_cell
+    from hil.matrix import Cell
 
     sys.stdout.reconfigure(line_buffering=True)  # type: ignore[union-attr]
     stop_processes_on_signals()
@@ -114,10 +118,11 @@ def _worker_main(cell_dir: Path) -> int:
         print(f"{time.strftime('%H:%M:%S')} {message}", flush=True)
 
     try:
-        api = robot_api(cell.robot, task["module"])
-        spec = api.cell_spec(cell.scenario, cell.fault, cell.seed, cell.params, cell.fault_params)
-        progress(f"cell {cell.name}: {type(spec).__name__} {spec!r}")
-        result = api.run_cell(cell_dir, spec, progress)
+        register_harness(cell.robot, task["module"])  # the asking side's registry entry
+        harness = load_harness(cell.robot)
+        spec = cell.spec(harness)
+        progress(f"cell {cell.name}: {spec!r}")
+        result = run_cell(cell_dir, spec, progress, harness)
     except Exception as exc:  # a cell that raises is a failed cell, not a crashed runner
         traceback.print_exc()
         result = CellResult(name=cell.name, robot=cell.robot, scenario=cell.scenario, fault=cell.fault,

@@ -21,38 +21,42 @@ File format::
     timeout_s = 120                      # s, the runner kills the cell after this
     tags = ["tracking"]
     name = "{robot}-{scenario}-{fault}"  # optional; placeholders robot, scenario, fault, seed
+    control = "idle"                     # optional: a negative control replaces the daemon
+    expect = "fail"                      # optional ("pass"): a negative control, passed when it
+    expect_failed = ["progress"]         #   fails on every figure named here (and does not crash)
 
 One ``[[cell]]`` entry expands to the product of its scenarios, faults and seeds. Tables merge
 defaults < robot defaults < cell, key by key; tags are joined. Every cell is checked against
 its robot module (``SCENARIO_NAMES``, ``FAULT_NAMES`` and ``cell_spec``) when the file is read,
-so a bad file fails before anything starts, with a message naming the file, the cell and the key.
+so a bad file fails before anything starts, with a message naming the file, the cell and the key;
+a scenario × fault pair that cannot apply is refused with the harness's reason.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib
 import json
 import math
 import string
 import tomllib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hil.engine import HARNESSES, CellSpec, RobotHarness, load_harness
 from hil.report import CellResult, Figure
 
-#: Robot name → the module that runs its cells (imported when first needed).
-ROBOT_MODULES: dict[str, str] = {"mwor": "hil.mwor_run", "quad": "hil.quad_run", "sphere": "hil.sphere_run"}
+#: Robot name → its harness ("module:Class"); the engine's registry.
+ROBOT_MODULES = HARNESSES
 
 #: The matrices that ship with the project, by name.
 MATRIX_FOLDER = Path(__file__).with_name("matrices")
 
 CRITERION_OPS = {"max": "<=", "min": ">="}
 _CELL_KEYS = {"name", "robot", "scenario", "scenarios", "fault", "faults", "seed", "seeds", "params",
-              "fault_params", "criteria", "timeout_s", "tags"}
+              "fault_params", "criteria", "timeout_s", "tags", "control", "expect", "expect_failed"}
 _TOP_KEYS = {"name", "description", "defaults", "cell"}
 DEFAULT_TIMEOUT_S = 300.0
 _TWINS = {"scenario": "scenarios", "fault": "faults", "seed": "seeds",
@@ -86,12 +90,22 @@ class Cell:
     criteria: tuple[Criterion, ...] = ()
     timeout_s: float = DEFAULT_TIMEOUT_S
     tags: tuple[str, ...] = ()
+    control: str = "none"
+    expect: str = "pass"
+    expect_failed: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "robot": self.robot, "scenario": self.scenario, "fault": self.fault,
                 "seed": self.seed, "params": dict(self.params), "fault_params": dict(self.fault_params),
                 "criteria": {c.figure: {_op_key(c.op): c.limit} for c in self.criteria},
-                "timeout_s": self.timeout_s, "tags": list(self.tags)}
+                "timeout_s": self.timeout_s, "tags": list(self.tags), "control": self.control,
+                "expect": self.expect, "expect_failed": list(self.expect_failed)}
+
+    def spec(self, harness: RobotHarness | None = None) -> CellSpec:
+        """The engine's CellSpec of this cell (CellSpecError when the harness refuses it)."""
+        harness = harness or load_harness(self.robot)
+        return harness.cell_spec(self.scenario, self.fault, self.seed, self.params, self.fault_params, name=self.name,
+                                 control=self.control, expect=self.expect, expect_failed=self.expect_failed)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Cell:
@@ -100,7 +114,9 @@ class Cell:
         return cls(name=data["name"], robot=data["robot"], scenario=data["scenario"], fault=data.get("fault", "none"),
                    seed=int(data.get("seed", 0)), params=dict(data.get("params", {})),
                    fault_params=dict(data.get("fault_params", {})), criteria=criteria,
-                   timeout_s=float(data.get("timeout_s", DEFAULT_TIMEOUT_S)), tags=tuple(data.get("tags", ())))
+                   timeout_s=float(data.get("timeout_s", DEFAULT_TIMEOUT_S)), tags=tuple(data.get("tags", ())),
+                   control=data.get("control", "none"), expect=data.get("expect", "pass"),
+                   expect_failed=tuple(data.get("expect_failed", ())))
 
     def fingerprint(self) -> str:
         """Hash of what the cell runs (not its criteria, which are applied afterwards): a finished cell
@@ -135,34 +151,14 @@ def _op_key(op: str) -> str:
 # ----------------------------------------------------------------------------------------------- robots
 
 
-def register_robot(name: str, module: str) -> None:
-    """Add (or replace) a robot: ``module`` is the import name of its run module."""
-    ROBOT_MODULES[name] = module
+def register_robot(name: str, target: str) -> None:
+    """Add (or replace) a robot: ``target`` is its harness, "module:HarnessClass"."""
+    HARNESSES[name] = target
 
 
-@dataclass(frozen=True)
-class RobotApi:
-    """What the runner needs of a robot's run module."""
-
-    module: str
-    scenario_names: tuple[str, ...]
-    fault_names: tuple[str, ...]
-    cell_spec: Callable[..., Any]
-    run_cell: Callable[..., CellResult]
-
-
-def robot_api(robot: str, module_name: str | None = None) -> RobotApi:
-    """The run module of ``robot`` (imported now); ValueError for an unknown robot."""
-    module_name = module_name or ROBOT_MODULES.get(robot)
-    if module_name is None:
-        raise ValueError(f"unknown robot {robot!r}; known: {', '.join(sorted(ROBOT_MODULES))}")
-    module = importlib.import_module(module_name)
-    missing = [n for n in ("SCENARIO_NAMES", "FAULT_NAMES", "cell_spec", "run_cell") if not hasattr(module, n)]
-    if missing:
-        raise ValueError(f"robot {robot!r}: module {module_name} lacks {', '.join(missing)} (the HIL cell contract)")
-    return RobotApi(module_name, tuple(module.SCENARIO_NAMES), tuple(module.FAULT_NAMES), module.cell_spec,
-                    module.run_cell)
-
+def robot_api(robot: str) -> RobotHarness:
+    """The harness of ``robot`` (imported now); ValueError for an unknown robot."""
+    return load_harness(robot)
 
 
 # ----------------------------------------------------------------------------------------------- parsing
@@ -229,7 +225,7 @@ def parse_matrix(data: Mapping[str, Any], source: str = "<matrix>", default_name
         raise MatrixError(f"{source}: no [[cell]] entries")
     cells: list[Cell] = []
     seen: dict[str, int] = {}
-    apis: dict[str, RobotApi] = {}
+    apis: dict[str, RobotHarness] = {}
     for index, entry in enumerate(entries, start=1):
         where = f"{source}: cell #{index}" + (f" ({entry['name']})" if isinstance(entry.get("name"), str) else "")
         unknown = set(entry) - _CELL_KEYS
@@ -259,7 +255,7 @@ def parse_matrix(data: Mapping[str, Any], source: str = "<matrix>", default_name
                     try:
                         apis[robot] = robot_api(robot)
                     except (ImportError, ValueError) as exc:
-                        raise MatrixError(f"{where}: robot {robot!r}: cannot load its run module: {exc}") from None
+                        raise MatrixError(f"{where}: robot {robot!r}: cannot load its harness: {exc}") from None
                 _validate(cell, apis[robot], where)
             cells.append(cell)
     return Matrix(name=name, description=description, cells=tuple(cells), source=source)
@@ -357,8 +353,20 @@ def _make_cell(entry: dict[str, Any], robot: str, where: str) -> Cell:
     for tag in tags:
         _typed(tag, str, f"{where}: tags")
     criteria = _criteria(_typed(entry.get("criteria", {}), dict, f"{where}: criteria"), where)
+    control = _typed(entry.get("control", "none"), str, f"{where}: control")
+    expect = _typed(entry.get("expect", "pass"), str, f"{where}: expect")
+    if expect not in ("pass", "fail"):
+        raise MatrixError(f"{where}: expect: must be \"pass\" or \"fail\", got {expect!r}")
+    expect_failed = _typed(entry.get("expect_failed", []), list, f"{where}: expect_failed")
+    for figure in expect_failed:
+        _typed(figure, str, f"{where}: expect_failed")
+    if expect == "fail" and not expect_failed:
+        raise MatrixError(f"{where}: expect = \"fail\" needs expect_failed, the figures that must fail")
+    if expect == "pass" and expect_failed:
+        raise MatrixError(f"{where}: expect_failed is only for cells with expect = \"fail\"")
     return Cell(name=name, robot=robot, scenario=scenario, fault=fault, seed=seed, params=dict(params),
-                fault_params=dict(fault_params), criteria=criteria, timeout_s=timeout, tags=tuple(tags))
+                fault_params=dict(fault_params), criteria=criteria, timeout_s=timeout, tags=tuple(tags),
+                control=control, expect=expect, expect_failed=tuple(expect_failed))
 
 
 def _criteria(table: Mapping[str, Any], where: str) -> tuple[Criterion, ...]:
@@ -379,17 +387,17 @@ def _criteria(table: Mapping[str, Any], where: str) -> tuple[Criterion, ...]:
     return tuple(out)
 
 
-def _validate(cell: Cell, api: RobotApi, where: str) -> None:
-    if cell.scenario not in api.scenario_names:
+def _validate(cell: Cell, harness: RobotHarness, where: str) -> None:
+    if cell.scenario not in harness.scenarios:
         raise MatrixError(f"{where}: scenario: unknown {cell.robot} scenario {cell.scenario!r}; "
-                          f"known: {', '.join(api.scenario_names)}")
-    if cell.fault not in api.fault_names:
+                          f"known: {', '.join(harness.scenarios)}")
+    if cell.fault not in harness.fault_names():
         raise MatrixError(f"{where}: fault: unknown {cell.robot} fault {cell.fault!r}; "
-                          f"known: {', '.join(api.fault_names)}")
+                          f"known: {', '.join(harness.fault_names())}")
     try:
-        api.cell_spec(cell.scenario, cell.fault, cell.seed, cell.params, cell.fault_params)
+        cell.spec(harness)
     except (ValueError, TypeError) as exc:
-        raise MatrixError(f"{where}: {cell.robot} cell_spec rejects the cell: {exc}") from None
+        raise MatrixError(f"{where}: {exc}") from None
 
 
 # ----------------------------------------------------------------------------------------------- criteria
@@ -401,8 +409,11 @@ def apply_criteria(result: CellResult, criteria: Sequence[Criterion]) -> CellRes
     figures = list(result.figures)
     by_name = {f.name: i for i, f in enumerate(figures)}
     missing = []
+    daemon_figures = []
     for c in criteria:
-        if c.figure in by_name:
+        if c.figure in by_name and figures[by_name[c.figure]].source == "daemon":
+            daemon_figures.append(c.figure)
+        elif c.figure in by_name:
             i = by_name[c.figure]
             figures[i] = dataclasses.replace(figures[i], limit=c.limit, op=c.op)
         else:
@@ -410,6 +421,9 @@ def apply_criteria(result: CellResult, criteria: Sequence[Criterion]) -> CellRes
             figures.append(Figure(c.figure, None, limit=c.limit, op=c.op,
                                   description="criterion from the matrix; the cell did not produce this figure"))
     error = result.error
+    if daemon_figures and error is None:
+        error = (f"criteria name figure(s) that are the daemon's own report, which never decides a verdict: "
+                 f"{', '.join(daemon_figures)}")
     if missing and error is None:
         produced = ", ".join(f.name for f in result.figures) or "none"
         error = (f"criteria name figure(s) the cell did not produce: {', '.join(missing)} "

@@ -12,10 +12,19 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from xml.etree import ElementTree as ET
 
+#: Where a figure comes from: the judge (the simulator's record and the scenario's definition) or
+#: the daemon's own report (its logs, health, loop statistics), which is information only.
+FIGURE_SOURCES = ("judge", "daemon")
+_OPS = {"<=": lambda v, lim: v <= lim, ">=": lambda v, lim: v >= lim, "<": lambda v, lim: v < lim,
+        ">": lambda v, lim: v > lim, "==": lambda v, lim: v == lim}
+
 
 @dataclass(frozen=True)
 class Figure:
-    """One measured figure and, when it is judged, its criterion (value <op> limit)."""
+    """One measured figure and, when it is judged, its criterion (value <op> limit).
+
+    ``source = "daemon"`` marks what the daemon says about itself: such a figure is shown in the
+    report and can never carry a limit (ValueError), so it never decides a verdict."""
 
     name: str
     value: float | None
@@ -23,6 +32,15 @@ class Figure:
     limit: float | None = None
     op: str = "<="
     description: str = ""
+    source: str = "judge"
+
+    def __post_init__(self) -> None:
+        if self.op not in _OPS:
+            raise ValueError(f"figure {self.name}: unknown op {self.op!r}; one of {', '.join(_OPS)}")
+        if self.source not in FIGURE_SOURCES:
+            raise ValueError(f"figure {self.name}: unknown source {self.source!r}; one of {FIGURE_SOURCES}")
+        if self.source == "daemon" and self.limit is not None:
+            raise ValueError(f"figure {self.name} is the daemon's own report and cannot carry a pass criterion")
 
     @property
     def judged(self) -> bool:
@@ -34,8 +52,7 @@ class Figure:
             return True
         if self.value is None:
             return False
-        return bool({"<=": self.value <= self.limit, ">=": self.value >= self.limit,
-                     "<": self.value < self.limit, ">": self.value > self.limit}[self.op])
+        return bool(_OPS[self.op](self.value, self.limit))
 
     def criterion(self) -> str:
         return "" if self.limit is None else f"{self.op} {self.limit:g} {self.unit}".strip()
@@ -43,7 +60,12 @@ class Figure:
 
 @dataclass
 class CellResult:
-    """The outcome of one HIL cell (robot × scenario × fault)."""
+    """The outcome of one HIL cell (robot × scenario × fault).
+
+    A cell passes when it ran without error, produced at least one judged figure and every judged
+    figure passed. A cell expected to fail (``expect = "fail"``, a negative control) passes when it
+    ran without error and every figure named in ``expect_failed`` was judged and failed: it failed
+    for the stated reason, not by crashing."""
 
     name: str
     robot: str
@@ -54,14 +76,39 @@ class CellResult:
     logs: dict[str, str] = field(default_factory=dict)
     error: str | None = None
     duration_s: float = 0.0
+    expect: str = "pass"
+    expect_failed: tuple[str, ...] = ()
+    control: str = "none"
+
+    @property
+    def judged_figures(self) -> list[Figure]:
+        return [f for f in self.figures if f.judged]
+
+    @property
+    def verdict_without_expectation(self) -> bool:
+        """Whether the cell itself passed (before ``expect`` is applied)."""
+        judged = self.judged_figures
+        return self.error is None and bool(judged) and all(f.passed for f in judged)
 
     @property
     def passed(self) -> bool:
-        return self.error is None and all(f.passed for f in self.figures)
+        if self.expect == "fail":
+            return self.error is None and not self.missing_expected_failures()
+        return self.verdict_without_expectation
+
+    def missing_expected_failures(self) -> list[str]:
+        """The ``expect_failed`` figures that did not fail (absent, unjudged or passed)."""
+        by_name = {f.name: f for f in self.figures}
+        return [n for n in self.expect_failed if n not in by_name or not by_name[n].judged or by_name[n].passed]
 
     def failures(self) -> list[str]:
-        out = [f"{f.name} = {_fmt(f.value)} {f.unit}, must be {f.criterion()}" for f in self.figures
-               if not f.passed]
+        if self.expect == "fail":
+            out = [f"expected to fail on {name}, which did not fail" for name in self.missing_expected_failures()]
+        else:
+            out = [f"{f.name} = {_fmt(f.value)} {f.unit}, must be {f.criterion()}" for f in self.figures
+                   if not f.passed]
+            if self.error is None and not self.judged_figures:
+                out.append("no judged figure: a cell that judges nothing has not passed")
         if self.error:
             out.insert(0, self.error)
         return out
@@ -94,6 +141,7 @@ def _as_json(meta: dict, cells: list[CellResult], out_dir: Path) -> dict:
         "passed": all(c.passed for c in cells),
         "cells": [{
             "name": c.name, "robot": c.robot, "scenario": c.scenario, "fault": c.fault,
+            "control": c.control, "expect": c.expect, "expect_failed": list(c.expect_failed),
             "passed": c.passed, "error": c.error, "duration_s": round(c.duration_s, 2),
             "figures": {f.name: {**asdict(f), "passed": f.passed} for f in c.figures},
             "plots": [str(p.relative_to(out_dir)) if p.is_relative_to(out_dir) else str(p) for p in c.plots],

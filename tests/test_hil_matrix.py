@@ -92,7 +92,7 @@ _CELL = 'robot = "mwor"\nscenario = "line"\n'
     ("[[cell]]\nrobot = \"mwor\"\nscenario = \"zigzag\"\n", ["cell #1", "scenario", "'zigzag'", "figure-eight"]),
     ("[[cell]]\n" + _CELL + "fault = \"meteor\"\n", ["cell #1", "fault", "unknown mwor fault 'meteor'", "none"]),
     ("[[cell]]\n" + _CELL + "colour = 3\n", ["cell #1", "unknown key(s) colour"]),
-    ("[[cell]]\n" + _CELL + "params = { warp = 9 }\n", ["cell #1", "cell_spec", "warp"]),
+    ("[[cell]]\n" + _CELL + "params = { warp = 9 }\n", ["cell #1", "unknown parameter", "warp"]),
     ("[[cell]]\n" + _CELL + "params = { duration_s = \"long\" }\n", ["cell #1", "duration_s", "'long'"]),
     ("[[cell]]\n" + _CELL + "timeout_s = \"soon\"\n", ["cell #1", "timeout_s", "must be a number"]),
     ("[[cell]]\n" + _CELL + "timeout_s = -1\n", ["cell #1", "timeout_s", "> 0"]),
@@ -169,8 +169,7 @@ def test_a_robot_module_without_the_cell_contract_is_refused(tmp_path: Path,
                                                               monkeypatch: pytest.MonkeyPatch) -> None:
     from hil import matrix
 
-    monkeypatch.setitem(matrix.ROBOT_MODULES, "bare", "json")
+    monkeypatch.setitem(matrix.ROBOT_MODULES, "bare", "json:Harness")
     path = _write(tmp_path, '[[cell]]\nrobot = "bare"\nscenario = "x"\n')
-    with pytest.raises(MatrixError, match=r"cell #1: robot 'bare': .*json lacks SCENARIO_NAMES, FAULT_NAMES, "
-                                          r"cell_spec, run_cell"):
+    with pytest.raises(MatrixError, match=r"cell #1: robot 'bare': .*json has no Harness \(the HIL cell contract\)"):
         load_matrix(path)

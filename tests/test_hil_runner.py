@@ -26,6 +26,7 @@ import psutil
 import pytest
 
 from hil import executors
+from hil.legacy import LegacyHarness
 from hil.matrix import Matrix, load_matrix, register_robot
 from hil.process import ManagedProcess, stop_all
 from hil.report import CellResult, Figure
@@ -110,7 +111,12 @@ def run_cell(out_dir: Path, spec: FakeSpec, progress: Callable[[str], None] = pr
                       duration_s=time.time() - started)
 
 
-register_robot("fake", __name__)
+class FakeHarness(LegacyHarness):
+    robot = "fake"
+    module = __name__
+
+
+register_robot("fake", f"{__name__}:FakeHarness")
 
 # ------------------------------------------------------------------------------------------ helpers
 
@@ -185,7 +191,7 @@ def test_parallel_cells_criteria_and_reports(tmp_path: Path) -> None:
     cells = {c["name"]: c for c in doc["cells"]}
     assert cells["fake-ok-s2"]["figures"]["value"] == {
         "name": "value", "value": 3.0, "unit": "m", "limit": 2.5, "op": "<=",
-        "description": "the spec's value plus the seed", "judged": True, "passed": False}
+        "description": "the spec's value plus the seed", "source": "judge", "judged": True, "passed": False}
     assert cells["fake-glitch"]["fault_windows"] == [{"kind": "drop_bytes", "start_s": 1.0, "end_s": 2.5,
                                                       "dropped": 7}]
     assert "reaction_s" in cells["fake-glitch"]["error"] and "did not produce" in cells["fake-glitch"]["error"]
@@ -336,7 +342,7 @@ _RUNNER_SCRIPT = """
 import sys
 sys.path.insert(0, {tests!r})
 from hil.matrix import register_robot
-register_robot("fake", "test_hil_runner")
+register_robot("fake", "test_hil_runner:FakeHarness")
 from hil.cli import main
 sys.exit(main(["run", "--matrix", {matrix!r}, "--jobs", "2", "--out", {out!r}]))
 """
