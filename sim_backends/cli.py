@@ -26,8 +26,9 @@ if importlib.util.find_spec("pybullet") is None:  # the `sim` extra is not insta
 
 
 def _run_mwor(args: argparse.Namespace) -> int:
-    from onboard.runtime.logging import setup_logging
-    from sim_backends.mwor_sim import MworSimulator, write_json_atomic
+    from core.jsonutil import write_json_atomic
+    from core.logging import setup_logging
+    from sim_backends.mwor_sim import MworSimulator
 
     setup_logging(args.log_level, fmt=args.log_format)
     log = logging.getLogger("jetbridge.sim.mwor")
@@ -90,10 +91,10 @@ def add_fault_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_quad(args: argparse.Namespace) -> int:
+    from core.jsonutil import write_json_atomic
+    from core.logging import setup_logging
     from drivers.mavlink.errors import SigningKeyError
     from drivers.mavlink.signing import load_signing_key
-    from onboard.runtime.logging import setup_logging
-    from sim_backends.mwor_sim import write_json_atomic
     from sim_backends.quad_sim import QuadSimulator
 
     setup_logging(args.log_level, fmt=args.log_format)

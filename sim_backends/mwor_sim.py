@@ -14,7 +14,6 @@ wheels). Each window's start and end go to ``/sim/fault`` in the record.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import threading
@@ -35,7 +34,7 @@ from sim_backends.opencr.protocol2 import build_packet
 from sim_backends.opencr.pty_link import PtySerialEndpoint
 
 if TYPE_CHECKING:
-    from onboard.runtime.clock import SimClock
+    from core.clock import SimClock
 
 log = logging.getLogger("jetbridge.sim.mwor")
 
@@ -50,13 +49,6 @@ class MworSimConfig:
     firmware_tick_s: float = 0.02
     chunk_s: float = 0.004
     record_rate_hz: float = 100.0
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write JSON so a reader never sees half a file (tmp + rename)."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
 
 
 class _MworRig:
@@ -236,7 +228,7 @@ class MworSimulator(_MworRig):
 class LockstepMworSimulator(_MworRig):
     """The same world, firmware and pty, stepped by a simulated clock instead of real time.
 
-    Register it on a ``SimClock`` (``onboard.runtime.clock``): every advance of the clock steps
+    Register it on a ``SimClock`` (``core.clock``): every advance of the clock steps
     the physics by exactly that interval and runs the firmware ticks that fall inside it, so an
     in-process test of a daemon is deterministic in simulated time while the bytes still cross a
     real pty through the unmodified driver.

@@ -26,8 +26,8 @@ from pathlib import Path
 from typing import Any
 
 import sim_backends.quad  # noqa: F401  (MAVLink 2 before pymavlink)
+from core.logging import get_logger
 from faults.plans import FaultPlan
-from onboard.runtime.logging import get_logger
 from onboard.runtime.telemetry import TelemetryWriter
 from sim_backends.quad.autopilot import AutopilotConfig, SimulatedAutopilot
 from sim_backends.quad.device_faults import QuadDeviceFaults

@@ -31,9 +31,9 @@ def _start(text: str) -> tuple[float, float]:
 
 
 def _run_sphere(args: argparse.Namespace) -> int:
-    from onboard.runtime.logging import setup_logging
+    from core.jsonutil import write_json_atomic
+    from core.logging import setup_logging
     from sim_backends.cli import arm_fault_start, load_fault_plan
-    from sim_backends.mwor_sim import write_json_atomic
     from sim_backends.sphere_sim import SphereSimConfig, SphereSimulator
 
     setup_logging(args.log_level, fmt=args.log_format)

@@ -55,13 +55,13 @@ import can
 import numpy as np
 import pybullet as p
 
+from core.clock import SimClock, WallClock
 from drivers.canmotor import imu as imu_codec
 from drivers.canmotor import protocol
 from drivers.canmotor.errors import ProtocolError
 from drivers.canmotor.protocol import AxisError, AxisState
 from faults.clock import DeviceFaultSchedule
 from faults.plans import NO_FAULT, FaultPlan
-from onboard.runtime.clock import SimClock, WallClock
 from onboard.runtime.telemetry import TelemetryWriter
 from sim_backends.canmotor.controller import (
     ControllerConfig,

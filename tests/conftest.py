@@ -7,7 +7,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from onboard.runtime import logging as project_logging
+from core import logging as project_logging
 
 
 @pytest.fixture(autouse=True)

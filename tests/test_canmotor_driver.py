@@ -25,6 +25,7 @@ from typing import Any
 import can
 import pytest
 
+from core.clock import SimClock
 from drivers.canmotor import protocol
 from drivers.canmotor.client import (
     BringUpError,
@@ -38,7 +39,6 @@ from drivers.canmotor.client import (
 from drivers.canmotor.config import AxisConfig, CanBusConfig, CanEndpoint, axes_for
 from drivers.canmotor.errors import CanMotorError, ProtocolError
 from drivers.canmotor.protocol import AxisError, AxisState, ControlMode, InputMode, ProcedureResult
-from onboard.runtime.clock import SimClock
 from sim_backends.canmotor import CommandRecord, ControllerConfig, SimulatedMotorControllers
 from sim_backends.canmotor import controller as sim_controller
 from sim_backends.canmotor.slcan import SlcanPtyAdapter

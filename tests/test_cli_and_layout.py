@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.mwor_run import jetbridge_command
+from hil.engine import jetbridge_command
 from onboard.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,4 +51,24 @@ def test_onboard_and_drivers_never_import_sim_hil_or_torch(package: str) -> None
     forbidden = {"sim_backends", "hil", "torch", "pybullet"}
     offenders = {str(p.relative_to(ROOT)): sorted(_imports(p) & forbidden)
                  for p in (ROOT / package).rglob("*.py") if _imports(p) & forbidden}
+    assert offenders == {}
+
+
+#: DESIGN.md "Layering": package → the project packages it may import.
+_LAYERS = {
+    "core": set(),
+    "faults": set(),
+    "drivers": {"core"},
+    "onboard": {"core", "drivers"},
+    "sim_backends": {"core", "faults", "drivers", "onboard"},
+    "hil": {"core", "faults", "drivers", "onboard", "sim_backends"},
+}
+
+
+@pytest.mark.parametrize("package", sorted(_LAYERS))
+def test_layering_nothing_below_imports_anything_above(package: str) -> None:
+    project = set(_LAYERS) | {"models_onnx"}
+    allowed = _LAYERS[package] | {package}
+    offenders = {str(p.relative_to(ROOT)): sorted((_imports(p) & project) - allowed)
+                 for p in (ROOT / package).rglob("*.py") if (_imports(p) & project) - allowed}
     assert offenders == {}

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from core.clock import SimClock
 from drivers.opencr import OpenCRClient
 from onboard.daemons.mwor import MworConfig, MworDaemon, OpenCRLinkConfig, TrajectoryConfig, main
-from onboard.runtime.clock import SimClock
 from onboard.runtime.health import HealthReporter
 from onboard.runtime.loop import FixedRateLoop
 from onboard.runtime.telemetry import TelemetryWriter, read_telemetry

@@ -14,7 +14,7 @@ import pytest
 from pymavlink import mavutil
 
 import sim_backends.quad  # noqa: F401  (sets MAVLINK20=1 before pymavlink is imported)
-from onboard.runtime.clock import SimClock
+from core.clock import SimClock
 from sim_backends.quad.autopilot import MODE_HOLD, MODE_LAND, MODE_OFFBOARD, AutopilotConfig, SimulatedAutopilot
 from sim_backends.quad.flight_control import (
     ROTOR_SPIN,

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from onboard.runtime.clock import Clock, SimClock, WallClock
+from core.clock import Clock, SimClock, WallClock
 from onboard.runtime.loop import FixedRateLoop, LoopStats, LoopTick
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from onboard.runtime.clock import SimClock
+from core.clock import SimClock
 from onboard.runtime.health import HealthReporter
 
 

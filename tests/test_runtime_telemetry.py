@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from core.clock import SimClock
 from onboard.runtime.bench_telemetry import kill_loss
-from onboard.runtime.clock import SimClock
 from onboard.runtime.telemetry import TelemetryRecord, TelemetryWriter, read_telemetry
 
 REPO = Path(__file__).resolve().parents[1]

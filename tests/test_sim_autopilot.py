@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from pymavlink import mavutil
 
 import sim_backends.quad  # noqa: F401  (sets MAVLINK20=1 before pymavlink is imported)
-from onboard.runtime.clock import SimClock
+from core.clock import SimClock
 from sim_backends.quad.autopilot import (
     MODE_HOLD,
     MODE_LAND,

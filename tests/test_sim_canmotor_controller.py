@@ -16,9 +16,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from core.clock import SimClock, WallClock
 from drivers.canmotor import protocol as p
 from drivers.canmotor.protocol import AxisError, AxisState, ControlMode, DecodedFrame, InputMode, ProcedureResult
-from onboard.runtime.clock import SimClock, WallClock
 from sim_backends.canmotor import (
     ControllerConfig,
     FirstOrderPlant,

@@ -27,6 +27,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from core.clock import SimClock
 from drivers.canmotor import imu
 from drivers.canmotor import protocol as cansimple
 from drivers.canmotor.errors import ProtocolError
@@ -47,7 +48,6 @@ from onboard.daemons.sphere import (
     open_client,
 )
 from onboard.navigation.sphere_odometry import SphereOdometry
-from onboard.runtime.clock import SimClock
 from onboard.runtime.config import ConfigError, config_from_dict, dump_config, load_config
 from onboard.runtime.loop import FixedRateLoop
 from sim_backends.sphere_sim import LockstepSphereSimulator, SphereSimConfig, can_frame_bits, euler_zyx

@@ -11,10 +11,10 @@ import numpy as np
 import pybullet as p
 import pytest
 
+from core.clock import SimClock
 from drivers.canmotor import protocol
 from onboard.control.sphere_fuzzy import BalanceFuzzyConfig, SphereFuzzyController
 from onboard.control.two_wheel import TwoWheelGeometry, body_to_wheel_rev_s
-from onboard.runtime.clock import SimClock
 from sim_backends.canmotor import ControllerConfig, MotorPlant, SimulatedMotorController
 from sim_backends.plant import Pose2D
 from sim_backends.sphere_world import (

@@ -73,6 +73,7 @@ from typing import Any
 
 import can
 
+from core.clock import Clock, WallClock
 from drivers.canmotor import protocol
 from drivers.canmotor.config import AxisConfig, CanBusConfig, CanEndpoint, axes_for
 from drivers.canmotor.errors import CanMotorError, ProtocolError
@@ -83,7 +84,6 @@ from drivers.canmotor.protocol import (
     ProcedureResult,
     describe_axis_error,
 )
-from onboard.runtime.clock import Clock, WallClock
 
 _log = logging.getLogger(__name__)
 

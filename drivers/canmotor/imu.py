@@ -51,8 +51,8 @@ import can
 import cantools
 from cantools.database.can import Database, Message
 
+from core.clock import Clock, WallClock
 from drivers.canmotor.errors import ProtocolError
-from onboard.runtime.clock import Clock, WallClock
 
 _log = logging.getLogger(__name__)
 

@@ -23,6 +23,7 @@ from typing import Any
 from pymavlink import mavutil
 
 import drivers.mavlink  # noqa: F401  (selects MAVLink 2 before pymavlink is imported)
+from core.logging import get_logger
 from drivers.mavlink.errors import (
     AutopilotNotFoundError,
     CommandDeniedError,
@@ -36,7 +37,6 @@ from drivers.mavlink.errors import (
 from drivers.mavlink.px4 import Px4Mode, mode_from_custom
 from drivers.mavlink.signing import load_signing_key
 from drivers.mavlink.tlog import TlogWriter
-from onboard.runtime.logging import get_logger
 
 log = get_logger(__name__)
 mavlink = mavutil.mavlink

@@ -10,7 +10,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from onboard.runtime.jsonutil import to_jsonable
+from core.jsonutil import to_jsonable
 from onboard.runtime.models import PROVIDER_ALIASES, Manifest, ModelError, default_models_dir
 
 DESCRIPTION = """\

@@ -34,13 +34,13 @@ from typing import Any, TextIO
 import cv2
 import numpy as np
 
+from core.jsonutil import to_jsonable
 from onboard.commands.segment import SegmentError, Source, collect_sources, iter_frames, prepare_out_dir
 from onboard.perception.lanes import tusimple
 from onboard.perception.lanes.pipeline import METHODS, LanePipeline, LanesConfig, LanesSetupError, frame_record
 from onboard.perception.lanes.smoothing import SmoothingConfig
 from onboard.perception.lanes.topview import CAMERA_PROFILES
 from onboard.perception.lanes.types import WORK_HEIGHT, WORK_WIDTH
-from onboard.runtime.jsonutil import to_jsonable
 
 EXIT_OK, EXIT_ERROR = 0, 2
 JSONL_NAME = "lanes.jsonl"

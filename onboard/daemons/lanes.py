@@ -37,13 +37,13 @@ from typing import Any, Literal, TextIO
 import cv2
 import numpy as np
 
+from core.jsonutil import to_jsonable
+from core.logging import get_logger
 from onboard.perception.lanes.departure import DepartureState
 from onboard.perception.lanes.pipeline import LanePipeline, LaneResult, LanesConfig, LanesSetupError, frame_record
 from onboard.runtime.config import bounded
 from onboard.runtime.daemon import daemon_main, module_cli
 from onboard.runtime.health import HealthReporter
-from onboard.runtime.jsonutil import to_jsonable
-from onboard.runtime.logging import get_logger
 from onboard.runtime.telemetry import TelemetryWriter
 
 log = get_logger("jetbridge.lanes")

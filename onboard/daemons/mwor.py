@@ -26,16 +26,16 @@ from typing import Literal
 
 import numpy as np
 
+from core.clock import Clock, WallClock
+from core.logging import get_logger
 from drivers.opencr import OpenCRClient, OpenCRError, OpenCRState
 from onboard.control.mecanum import MecanumGeometry
 from onboard.control.pi_tracking import PITrackingConfig, PITrackingController, TrackingCommand
 from onboard.control.trajectories import Reference, Trajectory, make_trajectory
 from onboard.navigation.odometry import WheelImuOdometry, yaw_from_quaternion
-from onboard.runtime.clock import Clock, WallClock
 from onboard.runtime.config import bounded
 from onboard.runtime.daemon import daemon_main
 from onboard.runtime.health import HealthReporter
-from onboard.runtime.logging import get_logger
 from onboard.runtime.loop import FixedRateLoop, LoopTick
 from onboard.runtime.telemetry import TelemetryWriter
 

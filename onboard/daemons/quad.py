@@ -29,6 +29,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
+from core.logging import get_logger
 from drivers.mavlink.client import TYPE_MASK_POSITION_VELOCITY_YAW, MavlinkClient, MavlinkConfig, Setpoint
 from drivers.mavlink.errors import AutopilotNotFoundError, CommandError, MavlinkError, ParameterError
 from drivers.mavlink.px4 import Px4Mode
@@ -36,7 +37,6 @@ from onboard.control.quad_commands import Pose, QuadCommand, QuadCommandConfig, 
 from onboard.runtime.config import bounded
 from onboard.runtime.daemon import daemon_main
 from onboard.runtime.health import HealthReporter
-from onboard.runtime.logging import get_logger
 from onboard.runtime.telemetry import TelemetryWriter
 
 log = get_logger("jetbridge.quad")

@@ -48,6 +48,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from core.clock import Clock, WallClock
+from core.logging import get_logger
 from drivers.canmotor import imu as imu_codec
 from drivers.canmotor.client import (
     BringUpError,
@@ -71,11 +73,9 @@ from onboard.control.sphere_fuzzy import (
 from onboard.control.sphere_paths import PathConfig
 from onboard.control.two_wheel import TwoWheelGeometry
 from onboard.navigation.sphere_odometry import SphereOdometry
-from onboard.runtime.clock import Clock, WallClock
 from onboard.runtime.config import bounded
 from onboard.runtime.daemon import daemon_main, module_cli
 from onboard.runtime.health import HealthReporter
-from onboard.runtime.logging import get_logger
 from onboard.runtime.loop import FixedRateLoop, LoopStats, LoopTick
 from onboard.runtime.telemetry import TelemetryWriter
 

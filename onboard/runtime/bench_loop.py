@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from onboard.runtime.clock import WallClock
+from core.clock import WallClock
 from onboard.runtime.loop import FixedRateLoop, LoopTick
 
 

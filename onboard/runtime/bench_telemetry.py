@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from onboard.runtime.clock import WallClock
+from core.clock import WallClock
 from onboard.runtime.loop import FixedRateLoop, LoopTick
 from onboard.runtime.telemetry import TelemetryRecord, TelemetryWriter, read_telemetry
 

@@ -7,8 +7,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
+from core.logging import setup_logging
 from onboard.runtime.config import ConfigError, load_config
-from onboard.runtime.logging import setup_logging
 
 ConfigT = TypeVar("ConfigT")
 

@@ -14,8 +14,8 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from onboard.runtime.clock import Clock, WallClock
-from onboard.runtime.jsonutil import to_jsonable
+from core.clock import Clock, WallClock
+from core.jsonutil import to_jsonable
 
 HealthState = Literal["configuring", "inactive", "active", "safe", "deactivating", "finalized", "fault"]
 #: The lifecycle states a health file may carry, with their meaning. A supervisor (systemd, the HIL

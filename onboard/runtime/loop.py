@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.runtime.clock import Clock
+from core.clock import Clock
 
 
 @dataclass(frozen=True, slots=True)

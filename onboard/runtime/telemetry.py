@@ -29,8 +29,8 @@ from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
-from onboard.runtime.clock import Clock
-from onboard.runtime.jsonutil import json_default, to_jsonable
+from core.clock import Clock
+from core.jsonutil import json_default, to_jsonable
 
 __all__ = ["TelemetryRecord", "TelemetryWriter", "read_telemetry"]
 

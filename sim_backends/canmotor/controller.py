@@ -29,7 +29,7 @@ Semantics (a subset of firmware 0.6, what the spherical robot uses):
   in ``frames_rejected`` / ``rejections`` and ignored. Well-formed commands the state machine
   refuses are counted in ``commands_refused`` and logged; they change only Procedure_Result.
 
-Time: everything is driven by the time passed in (s, a :class:`~onboard.runtime.clock.Clock`'s
+Time: everything is driven by the time passed in (s, a :class:`~core.clock.Clock`'s
 ``now()``), never by a clock read inside the logic. :meth:`SimulatedMotorController.handle_frame`
 and :meth:`~SimulatedMotorController.update` first run the controller up to that time, event by
 event in time order (watchdog expiry, reboot end, each cyclic message at its own due time, the
@@ -58,6 +58,7 @@ from typing import Protocol, runtime_checkable
 
 import can
 
+from core.clock import Clock, SimClock, WallClock
 from drivers.canmotor import protocol
 from drivers.canmotor.errors import ProtocolError
 from drivers.canmotor.protocol import (
@@ -69,7 +70,6 @@ from drivers.canmotor.protocol import (
     ProcedureResult,
     RebootAction,
 )
-from onboard.runtime.clock import Clock, SimClock, WallClock
 
 _log = logging.getLogger(__name__)
 

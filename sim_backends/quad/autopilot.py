@@ -80,7 +80,7 @@ from typing import Any
 
 from pymavlink import mavutil
 
-from onboard.runtime.clock import Clock, WallClock
+from core.clock import Clock, WallClock
 from sim_backends.quad.params import (
     OBL_ACT_HOLD,
     OBL_ACT_LAND,

@@ -13,7 +13,7 @@ import sys
 import time
 from typing import Any, Literal, TextIO
 
-from onboard.runtime.jsonutil import json_default, to_jsonable
+from core.jsonutil import json_default, to_jsonable
 
 # Attributes every LogRecord has; anything else on a record came from `extra=`.
 _STD_ATTRS = frozenset(vars(logging.LogRecord("", 0, "", 0, "", (), None))) | {"message", "asctime"}
