@@ -243,9 +243,35 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     quad.add_argument("--speed", type=float, default=0.5, metavar="M/S", help="cruise speed of the 1 m commands")
     quad.set_defaults(func=_run_quad)
 
+    faults = sub.add_parser(
+        "faults", help="the fault catalogue: every robot's named faults, who plays them, when, what they do",
+        description="Print the fault catalogue (faults/catalogue.py) that matrix cells name with `fault = ...`. "
+        "--markdown prints the table docs/hil.md carries (a test keeps the two equal).")
+    faults.add_argument("--robot", help="only this robot's faults")
+    faults.add_argument("--markdown", action="store_true", help="the Markdown table of docs/hil.md")
+    faults.set_defaults(func=_faults)
+
     from hil.sphere_cli import register_sphere
 
     register_sphere(sub)
+
+
+def _faults(args: argparse.Namespace) -> int:
+    from faults.catalogue import CATALOGUE, markdown_table
+
+    if args.markdown:
+        print(markdown_table(), end="")
+        return 0
+    chosen = [f for f in CATALOGUE if args.robot in (None, f.robot)]
+    if not chosen:
+        robots = sorted({f.robot for f in CATALOGUE})
+        print(f"jetbridge hil faults: unknown robot {args.robot!r}; known: {', '.join(robots)}", file=sys.stderr)
+        return EXIT_USAGE
+    for f in chosen:
+        params = ", ".join(f"{k}={v:g}" for _, ps in f.kinds for k, v in ps.items())
+        print(f"{f.robot:7s} {f.name:24s} {f.played_by:16s} {f.timing():14s} {f.description}"
+              + (f"  [{params}]" if params else ""))
+    return 0
 
 
 def _mwor_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup, defaults: bool) -> None:

@@ -439,6 +439,10 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
         harness.stop(run)
         _stop_loads(run)
         result.figures = harness.judge(run)
+        if spec.host_plan.windows:
+            from hil.cpu_load import cpu_load_figures
+
+            result.figures += cpu_load_figures(out_dir)
         result.plots = harness.plot(run)
     except (ProcessFailedError, OSError, KeyError, ValueError) as exc:
         result.error = f"{type(exc).__name__}: {exc}"

@@ -114,6 +114,20 @@ class CellResult:
         return out
 
 
+def _result_word(f: Figure) -> str:
+    """pass / FAIL for a judged figure; "daemon's report" for what the daemon says of itself."""
+    if f.source == "daemon":
+        return "daemon's report"
+    return "" if not f.judged else ("pass" if f.passed else "FAIL")
+
+
+def _expectation(c: CellResult) -> str:
+    if c.expect != "fail":
+        return ""
+    return (f"Negative control: expected to fail on {', '.join(c.expect_failed)}; "
+            f"{'it did' if c.passed else 'it did not'}.")
+
+
 def _fmt(value: float | None) -> str:
     if value is None:
         return "n/a"
@@ -197,10 +211,12 @@ def _html(meta: dict, cells: list[CellResult], out_dir: Path) -> str:
         parts.append(f"<h2 id='{esc(c.name)}'>{esc(c.name)}</h2>")
         if c.error:
             parts.append(f"<p class='fail'>{esc(c.error)}</p>")
+        if _expectation(c):
+            parts.append(f"<p>{esc(_expectation(c))}</p>")
         parts.append("<table><tr><th>figure</th><th>value</th><th>criterion</th><th>result</th>"
                      "<th>meaning</th></tr>")
         for f in c.figures:
-            res = "" if not f.judged else ("pass" if f.passed else "FAIL")
+            res = _result_word(f)
             parts.append(f"<tr><td>{esc(f.name)}</td><td>{_fmt(f.value)} {esc(f.unit)}</td>"
                          f"<td>{esc(f.criterion())}</td><td class='{res.lower()}'>{res}</td>"
                          f"<td>{esc(f.description)}</td></tr>")
@@ -223,9 +239,11 @@ def _markdown(meta: dict, cells: list[CellResult], out_dir: Path) -> str:
         lines += [f"## {c.name}: {'pass' if c.passed else 'FAIL'}", ""]
         if c.error:
             lines += [f"Error: {c.error}", ""]
+        if _expectation(c):
+            lines += [_expectation(c), ""]
         lines += ["| figure | value | criterion | result |", "|---|---|---|---|"]
         for f in c.figures:
-            res = "" if not f.judged else ("pass" if f.passed else "FAIL")
+            res = _result_word(f)
             lines.append(f"| {f.name} | {_fmt(f.value)} {f.unit} | {f.criterion()} | {res} |")
         lines.append("")
         for plot in c.plots:
