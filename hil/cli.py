@@ -56,12 +56,16 @@ def _list(matrix: Matrix) -> None:
 
 def _run_mwor(args: argparse.Namespace) -> int:
     from hil.cli_common import results_folder, run_cells, stop_processes_on_signals
-    from hil.mwor_run import MworRunSpec, run_cell
+    from hil.engine import CellSpecError, load_harness, run_cell
 
     out = results_folder(args.out, "mwor-")
     stop_processes_on_signals()
-    spec = MworRunSpec(duration_s=args.duration, rate_hz=args.rate, trajectory=args.trajectory, heading=args.heading,
-                       name=f"mwor-{args.trajectory.replace('_', '-')}")
+    try:
+        spec = load_harness("mwor").cell_spec(args.trajectory.replace("_", "-"), params={
+            "duration_s": args.duration, "rate_hz": args.rate, "heading": args.heading})
+    except CellSpecError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     return run_cells(out, [spec], run_cell, "jetbridge HIL run")
 
 
@@ -146,12 +150,18 @@ def _compare(args: argparse.Namespace) -> int:
 
 def _run_quad(args: argparse.Namespace) -> int:
     from hil.cli_common import results_folder, run_cells, stop_processes_on_signals
-    from hil.quad_run import QuadRunSpec, run_cell
+    from hil.engine import CellSpecError, load_harness, run_cell
 
+    harness = load_harness("quad")
+    try:
+        specs = [harness.cell_spec(scenario, args.fault, params={
+            "vehicle": args.vehicle, "world": args.world, "speed_mps": args.speed}, control=args.control)
+            for scenario in args.scenario]
+    except CellSpecError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
     out = results_folder(args.out, "quad-")
     stop_processes_on_signals()
-    specs = [QuadRunSpec(scenario=scenario, vehicle=args.vehicle, world=args.world, speed_mps=args.speed)
-             for scenario in args.scenario]
     return run_cells(out, specs, run_cell, "jetbridge HIL: quadrotor")
 
 
@@ -230,17 +240,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     quad = sub.add_parser(
         "quad", help="quadrotor scenarios: square, offboard-loss failsafe, unsigned commands, takeoff/land",
-        description="Start `jetbridge sim quad` and `jetbridge daemon quad` as two processes per scenario and "
-        "judge each from the simulator's ground truth: square (position error after each command, height "
-        "error), failsafe (daemon killed in flight: the autopilot must leave OFFBOARD within COM_OF_LOSS_T + "
-        "0.3 s and land), unsigned (a daemon without the key on a signed link must not arm the vehicle), "
-        "takeoff-land. Writes report.html, report.md, results.json and junit.xml; exits 1 on a failure.")
+        description="Start `jetbridge sim quad` and `jetbridge daemon quad` as two processes per scenario (the "
+        "one cell engine) and judge each from the simulator's record: square (each command's rebuilt goal reached, "
+        "progress along the path, the setpoint stream at the autopilot), failsafe (daemon killed in flight: the "
+        "autopilot must leave OFFBOARD within COM_OF_LOSS_T + 0.3 s and land), unsigned (unsigned arm, takeoff, "
+        "mode change and setpoints refused by the signed autopilot, the same signed fly), takeoff-land. Writes "
+        "report.html, report.md, results.json and junit.xml; exits 1 on a failure.")
     quad.add_argument("--out", type=Path, metavar="DIR", help="results folder (default hil-results/quad-<timestamp>)")
     quad.add_argument("--scenario", nargs="+", default=["square"],
                       choices=("square", "failsafe", "unsigned", "takeoff-land"), help="scenarios to run, in order")
     quad.add_argument("--vehicle", choices=("pybullet", "point-mass"), default="pybullet")
     quad.add_argument("--world", default="room", help="room, office or maze (default room)")
     quad.add_argument("--speed", type=float, default=0.5, metavar="M/S", help="cruise speed of the 1 m commands")
+    quad.add_argument("--fault", default="none", help="a quad fault of the catalogue (`jetbridge hil faults --robot "
+                      "quad`), default none")
+    quad.add_argument("--control", default="none",
+                      help="a negative control in place of the daemon: idle, zero-commands or wrong-path (must fail)")
     quad.set_defaults(func=_run_quad)
 
     faults = sub.add_parser(

@@ -10,8 +10,9 @@ fills small hooks.
                                             stop (exit codes) ── judge (simulator record + scenario) ── plot
 
 Every cell, whatever the robot:
-- the simulator gets the device faults of the plan (``--fault-plan``) and a SIGUSR1 at the
-  scenario's start (the plan clock's t = 0, recorded by the simulator);
+- the simulator runs under SCHED_FIFO below the daemons (``hil.cpu_load.device_realtime_prefix``)
+  where the machine permits it, gets the device faults of the plan (``--fault-plan``) and a SIGUSR1
+  at the scenario's start (the plan clock's t = 0, recorded by the simulator);
 - the host faults (``cpu_load``) start before the daemon and run until the cell ends;
 - a negative control (``CellSpec.control``) replaces the daemon by one that must fail the cell;
 - the judge reads only what the simulator recorded and what the scenario defines. Figures the
@@ -38,6 +39,7 @@ from typing import Any, ClassVar
 
 from faults.catalogue import CatalogueFault, fault_plan, robot_faults
 from faults.plans import DEVICE_FAULTS, HOST_FAULTS, LINK_FAULTS, NO_FAULT, FaultPlan
+from hil.cpu_load import device_realtime_prefix
 from hil.process import (
     ManagedProcess,
     ProcessFailedError,
@@ -51,9 +53,9 @@ from hil.report import CellResult, Figure
 
 #: Robot name → "module:HarnessClass" (imported when first needed).
 HARNESSES: dict[str, str] = {
-    "mwor": "hil.legacy:MworLegacy",
-    "quad": "hil.legacy:QuadLegacy",
-    "sphere": "hil.legacy:SphereLegacy",
+    "mwor": "hil.robots.mwor:MworHarness",
+    "quad": "hil.robots.quad:QuadHarness",
+    "sphere": "hil.robots.sphere:SphereHarness",
 }
 
 #: Negative controls every harness offers: name → what the substituted daemon does.
@@ -308,7 +310,10 @@ class RobotHarness:
         if expect == "pass" and expect_failed:
             raise CellSpecError(f"{r}: expect_failed given for a cell expected to pass")
         try:
-            plan = fault_plan(r, fault, seed, fault_params)
+            if fault == "none":
+                plan = fault_plan(r, "none", seed, fault_params)
+            else:
+                plan = self.faults()[fault].plan(seed, fault_params)
         except ValueError as exc:
             raise CellSpecError(str(exc)) from None
         p = self.make_params(scenario, params)
@@ -352,7 +357,7 @@ class RobotHarness:
         run.t_start_wall = time.time()
         for relay in run.relays:
             relay.set_t0(run.t_start)
-        if run.sim is not None and run.sim.poll() is None:
+        if run.sim is not None and run.sim.alive():
             os.kill(run.sim.pid, signal.SIGUSR1)
 
     def run_scenario(self, run: CellRun) -> None:
@@ -404,8 +409,6 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
              harness: RobotHarness | None = None) -> CellResult:
     """Run one cell in ``out_dir`` and judge it; never leaves a process behind."""
     harness = harness or load_harness(spec.robot)
-    if hasattr(harness, "run_legacy"):
-        return harness.run_legacy(out_dir, spec, progress)
     out_dir = Path(out_dir).absolute()
     out_dir.mkdir(parents=True, exist_ok=True)
     result = CellResult(name=spec.name, robot=spec.robot, scenario=spec.scenario, fault=spec.fault,
@@ -418,6 +421,8 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
         argv = harness.simulator_argv(run)
         if spec.device_plan.windows:
             argv += ["--fault-plan", str(spec.device_plan.save(out_dir / "fault_plan.json"))]
+        # the device the simulator stands for has its own processor: the onboard computer's load does not slow it
+        argv = device_realtime_prefix() + argv
         run.sim = ManagedProcess("simulator", argv, out_dir / "sim.log")
         run.endpoints = wait_for_endpoints(out_dir / "endpoints.json", run.sim, 60.0)
         progress(f"[{spec.name}] simulator up: {', '.join(f'{k} {v}' for k, v in run.endpoints.items())}")

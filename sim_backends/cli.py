@@ -123,6 +123,7 @@ def _run_quad(args: argparse.Namespace) -> int:
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, _on_signal)
+    signal.signal(signal.SIGUSR1, lambda _signum, _frame: sim.start_scenario())  # the scenario's t = 0
     try:
         sim.start()
         endpoints = sim.endpoints()

@@ -28,6 +28,10 @@ wheel then integrates ω̇ = (τ_m − r·F_i·x̂)/J and the current is τ_m / 
 motors exert nothing and the wheels roll freely: ω_i follows the rolling constraint (zero slip,
 no traction force), only rolling resistance acts.
 
+``hold_in_place(True)`` pins the chassis where it stands, as an immovable obstacle would (a fixed
+pybullet constraint to the world): the motors, the wheels and the traction model keep running, so the
+wheels spin against the saturated traction force while the body does not move.
+
 The planar model uses the yaw of the chassis only (it stays flat on the plane). Forces are
 applied in ``WORLD_FRAME`` at the contact points every fixed physics substep, then
 ``stepSimulation``. Each world owns its own DIRECT client, so several worlds coexist in one
@@ -194,6 +198,7 @@ class MecanumWorld:
         self._friction_scale = cfg.floor_friction_scale
         self._steps = 0
         self._target_time = 0.0
+        self._hold: int | None = None  # pybullet constraint id while the chassis is held
         self._imu = ImuSample(np.zeros(3), np.array([0.0, 0.0, cfg.gravity]), np.array([1.0, 0.0, 0.0, 0.0]))
         start = cfg.start_pose
         self.set_pose(start.x, start.y, start.theta)
@@ -255,6 +260,28 @@ class MecanumWorld:
         if not scale >= 0.0:
             raise ValueError(f"friction scale must be >= 0, got {scale!r}")
         self._friction_scale = float(scale)
+
+    @property
+    def held(self) -> bool:
+        """Whether the chassis is pinned in place (:meth:`hold_in_place`)."""
+        return self._hold is not None
+
+    def hold_in_place(self, held: bool) -> None:
+        """Pin the chassis at its current pose (True) with a fixed constraint to the world, or free it
+        (False). Wheels, motors and traction forces keep running; only the body cannot move."""
+        self._check_open()
+        cid = self._cid
+        if held and self._hold is None:
+            pos, orn = p.getBasePositionAndOrientation(self._body, physicsClientId=cid)
+            p.resetBaseVelocity(self._body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=cid)
+            self._hold = p.createConstraint(
+                self._body, -1, -1, -1, p.JOINT_FIXED, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), pos,
+                childFrameOrientation=orn, physicsClientId=cid,
+            )  # fmt: skip
+            p.changeConstraint(self._hold, maxForce=1.0e5, physicsClientId=cid)
+        elif not held and self._hold is not None:
+            p.removeConstraint(self._hold, physicsClientId=cid)
+            self._hold = None
 
     def step(self, dt: float) -> None:
         """Advance by ``dt`` s in fixed substeps of ``physics_dt``; a remainder carries over."""

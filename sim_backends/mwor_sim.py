@@ -9,13 +9,21 @@ which the HIL harness judges a run by.
 Device faults (``fault_plan``, a ``faults.plans.FaultPlan``; see :class:`DeviceFaultSchedule` for
 its time origin): ``device_silent`` — the board's serial side hangs for the window: it reads and
 answers nothing (the firmware's tick keeps running, so its 500 ms heartbeat rule stops the
-wheels). Each window's start and end go to ``/sim/fault`` in the record.
+wheels); ``body_stuck`` — the base is pinned where it stands for the window (an immovable obstacle:
+:meth:`MecanumWorld.hold_in_place`), while the wheels, odometry and firmware keep running. Each
+window's start and end go to ``/sim/fault`` in the record.
+
+The scenario's start (the plan's t = 0, SIGUSR1 from the harness or ``--fault-epoch``) is recorded
+once on ``/sim/scenario`` (``{"event": "start"}`` at that moment's wall time), whether or not the plan
+has windows: the judge's fallback origin for the reference trajectory.
 """
 
 from __future__ import annotations
 
+import gc
 import logging
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -43,12 +51,16 @@ INST_PING = 0x01
 
 @dataclass(frozen=True)
 class MworSimConfig:
-    """Physics world, firmware tick (s), physics chunk per pacing step (s), record rate (Hz)."""
+    """Physics world, firmware tick (s), physics chunk per pacing step (s), record rate (Hz), and
+    Python's thread switch interval while the real-time simulator runs (s): the pty thread that
+    answers the host (and time-stamps what arrives) must not wait the default 5 ms for the GIL
+    while the physics thread computes."""
 
     world: MecanumWorldConfig = field(default_factory=MecanumWorldConfig)
     firmware_tick_s: float = 0.02
     chunk_s: float = 0.004
     record_rate_hz: float = 100.0
+    gil_switch_interval_s: float = 2e-4
 
 
 class _MworRig:
@@ -114,8 +126,9 @@ class MworSimulator(_MworRig):
                  link: Path | None = None, fault_plan: FaultPlan = NO_FAULT) -> None:
         super().__init__(config, link)
         self.recorder = TelemetryWriter(record) if record is not None else None
-        self.faults = DeviceFaultSchedule(fault_plan, {"device_silent"})
+        self.faults = DeviceFaultSchedule(fault_plan, {"device_silent", "body_stuck"})
         self._stop = threading.Event()
+        self._start_recorded = False
         self.busy_s = 0.0
         self.wall_s = 0.0
 
@@ -143,6 +156,18 @@ class MworSimulator(_MworRig):
         next_tick = t0
         next_record = t0
         record_period = 1.0 / cfg.record_rate_hz
+        previous_interval = sys.getswitchinterval()
+        sys.setswitchinterval(cfg.gil_switch_interval_s)
+        gc.collect()
+        gc.freeze()  # start-up's objects out of the collector's way: no full-heap pause holds the GIL
+        try:
+            self._run_loop(cfg, t0, duration, next_deadline, next_tick, next_record, record_period)
+        finally:
+            sys.setswitchinterval(previous_interval)
+        self.wall_s = time.monotonic() - t0
+
+    def _run_loop(self, cfg: MworSimConfig, t0: float, duration: float | None, next_deadline: float,
+                  next_tick: float, next_record: float, record_period: float) -> None:
         while not self._stop.is_set():
             now = time.monotonic()
             if duration is not None and now - t0 >= duration:
@@ -165,15 +190,20 @@ class MworSimulator(_MworRig):
                 self._record_ground_truth()
                 next_record += record_period
             self.busy_s += time.perf_counter() - busy0
-        self.wall_s = time.monotonic() - t0
 
     def _apply_faults(self, now: float) -> None:
-        """Device faults at a firmware tick: the serial side hangs while a device_silent window is on."""
+        """Device faults at a firmware tick: the serial side hangs while a device_silent window is on,
+        the base is held in place while a body_stuck window is on. Records the scenario's start once."""
+        offset = time.time() - time.monotonic()
+        if not self._start_recorded and self.faults.t0 is not None:
+            self._start_recorded = True
+            if self.recorder is not None:
+                self.recorder.log("/sim/scenario", {"event": "start"}, t=self.faults.t0 + offset)
         edges = self.faults.edges(now)
         if not edges:
             return
         self.device.responsive = not self.faults.active(now, "device_silent")
-        offset = time.time() - time.monotonic()
+        self.world.hold_in_place(bool(self.faults.active(now, "body_stuck")))
         for window, starting in edges:
             log.info("device fault %s %s", window.kind, "starts" if starting else "ends")
             if self.recorder is not None:
@@ -191,13 +221,18 @@ class MworSimulator(_MworRig):
         })
 
     def _drain_device_record(self) -> None:
-        """Move the device's record of commands received and goals applied into the MCAP."""
+        """Move the device's record of READs and WRITEs received and goals applied into the MCAP."""
         dev = self.device
         offset = time.time() - time.monotonic()
         while dev.command_log:
             rec = dev.command_log.popleft()
             if self.recorder is not None:
                 self.recorder.log("/sim/opencr/command", {"values": dict(rec.values)}, t=rec.time + offset)
+        while dev.read_log:
+            read = dev.read_log.popleft()
+            if self.recorder is not None:
+                self.recorder.log("/sim/opencr/read", {"address": read.address, "length": read.length},
+                                  t=read.time + offset)
         while dev.goal_log:
             goal = dev.goal_log.popleft()
             if self.recorder is not None:

@@ -10,16 +10,20 @@ fast, for protocol and mission tests) or the pybullet quadrotor in an indoor wor
 recorded to MCAP at ``record_hz`` when ``record`` is given, with the autopilot's own record
 of what it received and did, each at the time it happened: ``/sim/quad/mode`` (every mode
 change), ``/sim/quad/failsafe``, ``/sim/quad/command`` (every command and its result),
-``/sim/quad/setpoint`` (every offboard setpoint: the sender's ``time_boot_ms`` and whether it
-was applied, accepted, refused or dropped) and ``/sim/fault`` (each device-fault window).
+``/sim/quad/setpoint`` (every offboard setpoint: the sender's ``time_boot_ms``, whether it
+was applied, accepted, refused or dropped, the target it carried and whether it was signed),
+``/sim/quad/arm`` (every arming and disarming), ``/sim/quad/refused`` (every message refused
+unsigned on a signed link), ``/sim/scenario`` (the scenario's start, when
+:meth:`QuadSimulator.start_scenario` is called: SIGUSR1 to the process) and ``/sim/fault`` (each
+device-fault window).
 
 Device faults (``fault_plan``, the ``--fault-plan`` option): see
-:mod:`sim_backends.quad.device_faults`; their t = 0 is the autopilot's first entry into
-OFFBOARD, taken from its own mode log.
+:mod:`sim_backends.quad.device_faults`; their t = 0 is the scenario's start.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from pathlib import Path
@@ -106,7 +110,8 @@ class QuadSimulator:
         self._run_started: float | None = None
         self._wall_offset = time.time() - time.monotonic()
         self.faults = QuadDeviceFaults(fault_plan or FaultPlan(), self._wall_offset)
-        self._logged = {"mode": 0, "command": 0, "setpoint": 0}
+        self._logged = {"mode": 0, "command": 0, "setpoint": 0, "arm": 0, "refused": 0}
+        self._scenario_logged = False
         self._fault_state: list[dict[str, Any]] = self.faults.window_records()
 
     def start(self) -> QuadSimulator:
@@ -121,6 +126,10 @@ class QuadSimulator:
 
     def stop(self) -> None:
         self._stop.set()
+
+    def start_scenario(self, monotonic_s: float | None = None) -> None:
+        """The scenario's t = 0 (default now): the device faults' clock starts; recorded once."""
+        self.faults.start_at(time.monotonic() if monotonic_s is None else monotonic_s)
 
     @property
     def stopped(self) -> bool:
@@ -176,11 +185,23 @@ class QuadSimulator:
         for record in self._new("command", pilot.command_log):
             self.recorder.log("/sim/quad/command", {
                 "message": record.message, "command": record.command, "result": record.result,
-                "duplicate": record.duplicate, "source": list(record.source)}, t=self._wall(record.time))
+                "duplicate": record.duplicate, "source": list(record.source), "signed": record.signed,
+                "params": [None if math.isnan(v) else v for v in record.params]}, t=self._wall(record.time))
         for record in self._new("setpoint", pilot.setpoint_log):
             self.recorder.log("/sim/quad/setpoint", {
                 "time_boot_ms": record.time_boot_ms, "outcome": record.outcome,
-                "received_ms": int(record.time * 1000) & 0xFFFF_FFFF}, t=self._wall(record.time))
+                "received_ms": int(record.time * 1000) & 0xFFFF_FFFF, "target": list(record.target),
+                "signed": record.signed, "arrival_wall": record.arrival_wall}, t=self._wall(record.time))
+        for record in self._new("arm", pilot.arm_log):
+            self.recorder.log("/sim/quad/arm", {"armed": record.armed, "reason": record.reason},
+                              t=self._wall(record.time))
+        for record in self._new("refused", pilot.refused_log):
+            self.recorder.log("/sim/quad/refused", {"message": record.kind, "reason": "unsigned on a signed link"},
+                              t=self._wall(record.time))
+        start = self.faults.scenario_start
+        if start is not None and not self._scenario_logged:
+            self.recorder.log("/sim/scenario", {"start_wall": self._wall(start)}, t=self._wall(start))
+            self._scenario_logged = True
         self._record_faults()
 
     def _record_faults(self) -> None:

@@ -14,6 +14,7 @@ Also runnable as ``python -m sim_backends.sphere_cli --endpoints PATH …``.
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import signal
 import sys
@@ -38,6 +39,17 @@ def _run_sphere(args: argparse.Namespace) -> int:
 
     setup_logging(args.log_level, fmt=args.log_format)
     log = logging.getLogger("jetbridge.sim.sphere")
+    # The adapter's pty thread stamps each frame as it comes in: let it take the interpreter within
+    # 0.5 ms of waking (the default switch interval, 5 ms, would blur the record of arrival times).
+    sys.setswitchinterval(0.0005)
+    if args.realtime_priority > 0:
+        # The simulated devices are the rig's hardware: their record of when frames arrived must
+        # not depend on the load beside the daemon, so the whole process (one interpreter: every
+        # thread shares its lock) runs under SCHED_FIFO.
+        from onboard.runtime.realtime import RealtimeConfig, apply_realtime
+
+        status = apply_realtime(RealtimeConfig(priority=args.realtime_priority, lock_memory=False, fallback_nice=0))
+        log.info("real-time scheduling", extra={"realtime": status.as_dict()})
     try:
         config = SphereSimConfig.for_run(fan=args.fan, start=args.start, heading_deg=args.heading)
         sim = SphereSimulator(config, record=args.record, fault_plan=load_fault_plan(args.fault_plan))
@@ -54,6 +66,8 @@ def _run_sphere(args: argparse.Namespace) -> int:
     try:
         sim.start()
         states = sim.check_answers()
+        gc.collect()  # the world, codecs and databases built so far: out of the full collections' way
+        gc.freeze()
         endpoints = sim.endpoints()
         if args.endpoints is not None:
             write_json_atomic(args.endpoints, endpoints)
@@ -83,6 +97,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the ball's start position on the floor (m, default 0,0)")
     parser.add_argument("--heading", type=float, default=0.0, metavar="DEG",
                         help="the car's heading at start (deg, counter-clockwise from x; default 0)")
+    parser.add_argument("--realtime-priority", type=int, default=0, choices=range(0, 100), metavar="0..99",
+                        help="SCHED_FIFO priority of the simulator (0, the default: the default scheduler; the HIL "
+                        "harness gives 60, above the daemon's 50: the simulated devices stand in for hardware); "
+                        "refused without the right, it falls back and says so in its log")
     parser.add_argument("--log-format", choices=("json", "text"), default="json")
     parser.add_argument("--log-level", default="INFO")
     from sim_backends.cli import add_fault_arguments

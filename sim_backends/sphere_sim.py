@@ -21,7 +21,8 @@ grid from the same thread; the controllers run on their own thread
 (``SimulatedMotorControllers.start``). :class:`LockstepSphereSimulator` runs the same rig on a
 ``SimClock`` for in-process tests. Ground truth (ball centre position and velocity, heading, car
 pitch, fan tilt, wheel speeds and setpoints, axis states and errors), the controllers' record of
-the commands they received (every Set_Input_Vel too, on ``/sim/canmotor/input_vel``), axis-state
+the commands they received (every Set_Input_Vel too, on ``/sim/canmotor/input_vel``, with
+``bus_t``: when the adapter put the frame on the bus, UNIX s, the moment it came off the pty), axis-state
 changes and the bus statistics go to MCAP (``record``).
 
 Device faults (``fault_plan``, a ``faults.plans.FaultPlan``; t = 0 as in
@@ -33,7 +34,15 @@ Device faults (``fault_plan``, a ``faults.plans.FaultPlan``; t = 0 as in
 * ``sensor_stuck`` — the IMU node keeps sending (counters advance, Status VALID) but repeats the
   readings of the last sample before the window;
 * ``sensor_noisy`` — zero-mean Gaussian noise of ``sigma`` (rad, default 0.02) on roll, pitch, yaw
-  and fan tilt and of ``rate_sigma`` (rad/s, default 0) on the rates, seeded by the plan's seed.
+  and fan tilt and of ``rate_sigma`` (rad/s, default 0) on the rates, seeded by the plan's seed;
+* ``body_stuck`` — the shell's centre is held where it is (:meth:`SphereWorld.hold_shell`) for the
+  window: the motors still turn and the IMU and encoders still report, the ball cannot roll.
+
+The scenario's start (the plan's t = 0, SIGUSR1 from the harness) is recorded once on
+``/sim/scenario`` (``{"event": "start", "t_wall": UNIX s}``): the judge's time origin.
+
+The IMU's gyroscope has white noise (``SphereSimConfig.for_run``: σ 0.003 rad/s, a MEMS gyro's
+at 100 Hz), so that two successive readings are never bit-identical unless the sensor is frozen.
 """
 
 from __future__ import annotations
@@ -76,6 +85,9 @@ from sim_backends.sphere_world import FanConfig, SphereWheelPlant, SphereWorld, 
 log = logging.getLogger("jetbridge.sim.sphere")
 
 BITRATE = 1_000_000
+#: White noise of the simulated gyroscope (rad/s, σ per sample at 100 Hz): a MEMS gyro's
+#: (e.g. 0.014 °/s/√Hz over a 100 Hz bandwidth ≈ 0.0025 rad/s), 3 LSB of Imu_Rates.
+GYRO_NOISE_STD = 0.003
 _TWO_PI = 2.0 * math.pi
 
 
@@ -173,7 +185,7 @@ class SphereSimConfig:
     def for_run(cls, *, fan: bool = False, start: tuple[float, float] = (0.0, 0.0), heading_deg: float = 0.0,
                 **overrides: Any) -> SphereSimConfig:
         """The paper's robot (with or without the fan) placed at ``start`` (m) facing ``heading_deg``."""
-        world = SphereWorldConfig(fan=FanConfig() if fan else None,
+        world = SphereWorldConfig(fan=FanConfig() if fan else None, imu_gyro_noise_std=GYRO_NOISE_STD,
                                   start_pose=Pose2D(float(start[0]), float(start[1]), math.radians(heading_deg)))
         return cls(world=world, **overrides)
 
@@ -423,7 +435,8 @@ class _SphereRig:
     def __init__(self, config: SphereSimConfig | None, clock: WallClock | SimClock, channel: str | None,
                  record: Path | None, fault_plan: FaultPlan = NO_FAULT) -> None:
         self.config = cfg = config if config is not None else SphereSimConfig()
-        self.faults = DeviceFaultSchedule(fault_plan, {"motor_error", "sensor_stuck", "sensor_noisy"})
+        self.faults = DeviceFaultSchedule(fault_plan, {"motor_error", "sensor_stuck", "sensor_noisy", "body_stuck"})
+        self._start_recorded = False
         self.clock = clock
         self.channel = channel or f"sphere-{uuid.uuid4().hex[:12]}"
         self.lock = threading.RLock()
@@ -467,7 +480,12 @@ class _SphereRig:
 
     # -- per-step work --------------------------------------------------------------------------
     def _apply_faults(self, t: float) -> None:
-        """Device faults at ``t`` (s, the clock's): window edges switch them, each edge is recorded."""
+        """Device faults at ``t`` (s, the clock's): window edges switch them, each edge is recorded.
+        The scenario's start is recorded once, when the plan clock has started."""
+        if not self._start_recorded and self.faults.t0 is not None:
+            self._start_recorded = True
+            start_wall = self.wall_of(self.faults.t0)
+            self._record("/sim/scenario", {"event": "start", "t_wall": start_wall}, start_wall)
         edges = self.faults.edges(t)
         if not edges:
             return
@@ -476,6 +494,7 @@ class _SphereRig:
             noisy = self.faults.active(t, "sensor_noisy")
             self.imu.noise_sigma = max((w.param("sigma", 0.02) for w in noisy), default=0.0)
             self.imu.rate_noise_sigma = max((w.param("rate_sigma", 0.0) for w in noisy), default=0.0)
+            self.world.hold_shell(bool(self.faults.active(t, "body_stuck")))
         for window, starting in edges:
             if window.kind == "motor_error" and starting:
                 node = int(window.param("node", self.config.nodes[0]))
@@ -565,6 +584,7 @@ class _SphereRig:
                     self._record("/sim/canmotor/input_vel", {
                         "node": node, "input_vel": record.signals["Input_Vel"],
                         "torque_ff": record.signals["Input_Torque_FF"], "accepted": record.accepted,
+                        "bus_t": record.bus_time,
                     }, self.wall_of(record.time))
                 else:
                     self._record("/sim/canmotor/command", {

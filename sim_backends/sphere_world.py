@@ -479,6 +479,7 @@ class SphereWorld:
         self._wheel_pos = [0.0, 0.0]  # rad
         self._wheel_vel = [0.0, 0.0]  # rad/s
         self._imu = self._rest_imu()
+        self._hold: int | None = None  # the constraint holding the shell in place (body_stuck)
         start = cfg.start_pose
         self.set_pose(start.x, start.y, start.theta)
 
@@ -618,6 +619,24 @@ class SphereWorld:
         heading = _heading_of(_rotation(orn))
         fan = p.getLinkState(self._body, self._FAN, computeForwardKinematics=1, physicsClientId=cid)
         return -_lean_forward(_rotation(fan[1])[:, 2], heading)
+
+    @property
+    def shell_held(self) -> bool:
+        return self._hold is not None
+
+    def hold_shell(self, hold: bool) -> None:
+        """Hold the shell's centre where it is now (a point-to-point constraint to the world: the
+        shell may still turn, against the floor's friction, but cannot roll away), or let it go.
+        The car and the wheels inside keep moving; idempotent."""
+        self._check_open()
+        if hold and self._hold is None:
+            centre = p.getLinkState(self._body, self._SHELL, computeForwardKinematics=1, physicsClientId=self._cid)[0]
+            self._hold = p.createConstraint(self._body, self._SHELL, -1, -1, p.JOINT_POINT2POINT, (0.0, 0.0, 0.0),
+                                            (0.0, 0.0, 0.0), tuple(centre), physicsClientId=self._cid)
+            p.changeConstraint(self._hold, maxForce=1e4, physicsClientId=self._cid)
+        elif not hold and self._hold is not None:
+            p.removeConstraint(self._hold, physicsClientId=self._cid)
+            self._hold = None
 
     def set_pose(self, x: float, y: float, theta: float) -> None:
         """Place the robot at rest with the ball's centre above (x, y) m, the car upright, heading θ

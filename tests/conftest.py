@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import ctypes
 import logging
+import os
 from collections.abc import Iterator
 
 import pytest
@@ -20,3 +22,17 @@ def _isolated_logging() -> Iterator[None]:
         if getattr(handler, project_logging._HANDLER_FLAG, False):
             root.removeHandler(handler)
     root.setLevel(level)
+
+
+@pytest.fixture(autouse=True)
+def _ordinary_scheduling() -> Iterator[None]:
+    """A daemon run in-process applies its ``[realtime]`` section (SCHED_FIFO, mlockall) to the test
+    process itself: put the test process back on SCHED_OTHER, unlocked, after every test."""
+    yield
+    if os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.munlockall()
+    except (OSError, AttributeError):
+        pass

@@ -24,6 +24,8 @@ from typing import Any
 
 import can
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from core.clock import SimClock
 from drivers.canmotor import protocol
@@ -39,6 +41,7 @@ from drivers.canmotor.client import (
 from drivers.canmotor.config import AxisConfig, CanBusConfig, CanEndpoint, axes_for
 from drivers.canmotor.errors import CanMotorError, ProtocolError
 from drivers.canmotor.protocol import AxisError, AxisState, ControlMode, InputMode, ProcedureResult
+from drivers.canmotor.slcan_reader import MAX_ANSWER, SlcanAnswerSplitter, SlcanBus
 from sim_backends.canmotor import CommandRecord, ControllerConfig, SimulatedMotorControllers
 from sim_backends.canmotor import controller as sim_controller
 from sim_backends.canmotor.slcan import SlcanPtyAdapter
@@ -620,3 +623,76 @@ def test_open_bus_errors_are_clear(tmp_path: Any) -> None:
         CanMotorClient.from_endpoint(
             {"can": {"interface": "slcan", "channel": missing}, "nodes": [0]}, sleep_after_open=0
         )
+
+
+# ---------------------------------------------------------------------- slcan reader (whole reads)
+
+_BODY = st.binary(max_size=40).map(lambda b: bytes(c for c in b if c not in (0x0D, 0x07)))
+_ANSWER = st.tuples(_BODY, st.sampled_from([b"\r", b"\a"])).map(lambda t: t[0] + t[1])
+
+
+@given(st.lists(_ANSWER, max_size=30), st.lists(st.integers(1, 64), min_size=1, max_size=20))
+@settings(max_examples=300, deadline=None)
+def test_splitter_gives_every_answer_whatever_the_chunks(answers: list[bytes], cuts: list[int]) -> None:
+    data = b"".join(answers)
+    splitter, out, at, i = SlcanAnswerSplitter(), [], 0, 0
+    while at < len(data):
+        size = cuts[i % len(cuts)]
+        out += splitter.feed(data[at:at + size])
+        at, i = at + size, i + 1
+    assert out == answers
+    assert splitter.pending == 0
+
+
+@given(st.lists(st.binary(max_size=600), max_size=20))
+@settings(max_examples=300, deadline=None)
+def test_splitter_takes_any_bytes(chunks: list[bytes]) -> None:
+    splitter = SlcanAnswerSplitter()
+    for chunk in chunks:
+        for answer in splitter.feed(chunk):
+            assert answer[-1:] in (b"\r", b"\a")
+            assert b"\r" not in answer[:-1] and b"\a" not in answer[:-1]
+        assert splitter.pending <= MAX_ANSWER
+
+
+def test_splitter_drops_an_overlong_answer() -> None:
+    splitter = SlcanAnswerSplitter(max_answer=8)
+    assert splitter.feed(b"x" * 20) == []
+    assert splitter.overflows == 1 and splitter.pending <= 8
+    assert splitter.feed(b"\rt1230\r") in ([b"\r", b"t1230\r"], [b"xxxxxxxx\r", b"t1230\r"])
+
+
+def test_slcan_bus_reads_whole_chunks_through_the_adapter() -> None:
+    """open_bus("slcan") gives SlcanBus: frames arrive intact, in order, in far fewer reads than bytes."""
+    channel = f"slcan-{uuid.uuid4().hex[:8]}"
+    sim_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    with SlcanPtyAdapter(sim_bus) as adapter:
+        host = open_bus(CanBusConfig("slcan", adapter.path, 1_000_000, sleep_after_open=0.0))
+        try:
+            assert isinstance(host, SlcanBus)
+            opened = time.monotonic() + 2.0
+            while not adapter.adapter.open and time.monotonic() < opened:  # the adapter takes "O" on its thread
+                time.sleep(0.01)
+            peer = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+            try:
+                sent = [can.Message(arbitration_id=0x100 + i, is_extended_id=False, data=bytes([i] * 8))
+                        for i in range(50)]
+                for msg in sent:
+                    peer.send(msg)
+                got = []
+                deadline = time.monotonic() + 5.0
+                while len(got) < len(sent) and time.monotonic() < deadline:
+                    msg = host.recv(timeout=0.5)
+                    if msg is not None:
+                        got.append(msg)
+                assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+                    (m.arbitration_id, bytes(m.data)) for m in sent]
+                assert host.reads < 50 * 22 / 4  # whole reads, not one byte per call
+                t0 = time.monotonic()
+                assert host.recv(timeout=0.2) is None  # an idle bus: one wait, no polling
+                assert time.monotonic() - t0 >= 0.19
+            finally:
+                peer.shutdown()
+        finally:
+            host.shutdown()
+    sim_bus.shutdown()

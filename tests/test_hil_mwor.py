@@ -17,9 +17,9 @@ from xml.etree import ElementTree as ET
 import psutil
 import pytest
 
-from hil.mwor_run import MworRunSpec, daemon_config, jetbridge_command
+from hil.engine import jetbridge_command
 from hil.process import ManagedProcess, read_json, wait_for_endpoints, wait_for_health_state
-from onboard.daemons.mwor import TrajectoryConfig
+from onboard.daemons.mwor import MworConfig, OpenCRLinkConfig, OutputConfig, TrajectoryConfig
 from onboard.runtime.config import dump_config
 from onboard.runtime.telemetry import read_telemetry
 
@@ -55,10 +55,10 @@ def _pgid(pid: int) -> int | None:
 
 
 def _start_daemon(tmp_path: Path, port: str, trajectory: TrajectoryConfig) -> ManagedProcess:
-    spec = MworRunSpec(duration_s=trajectory.duration)
-    config = daemon_config(port, tmp_path, spec)
+    config = replace(MworConfig(), opencr=replace(OpenCRLinkConfig(), port=port), trajectory=trajectory,
+                     output=OutputConfig(telemetry=tmp_path / "daemon.mcap", health=tmp_path / "health.json"))
     config_path = tmp_path / "mwor.toml"
-    config_path.write_text(dump_config(replace(config, trajectory=trajectory)))
+    config_path.write_text(dump_config(config))
     return ManagedProcess("daemon", [*jetbridge_command(), "daemon", "mwor", "--config", str(config_path)],
                           tmp_path / "daemon.log")
 

@@ -1,8 +1,8 @@
-"""The HIL matrix runner against a fake robot module registered for the test: parallel cells,
-timeouts, crashes, resume, --only, reports, compare, SIGINT teardown and the Dask executor.
+"""The HIL matrix runner against a fake robot registered for the test: parallel cells, timeouts,
+crashes, resume, --only, reports, compare, SIGINT teardown and the Dask executor.
 
-This module is itself the fake robot's run module (``SCENARIO_NAMES``, ``FAULT_NAMES``,
-``cell_spec``, ``run_cell``): the runner's worker processes import it by name.
+This module holds the fake robot's harness (``FakeHarness``, run by the one cell engine): the
+runner's worker processes import it by name.
 """
 
 from __future__ import annotations
@@ -16,53 +16,33 @@ import sys
 import textwrap
 import time
 import zlib
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 from xml.etree import ElementTree as ET
 
 import psutil
 import pytest
 
+from faults.catalogue import CatalogueFault
 from hil import executors
-from hil.legacy import LegacyHarness
+from hil.engine import CellRun, RobotHarness
 from hil.matrix import Matrix, load_matrix, register_robot
 from hil.process import ManagedProcess, stop_all
-from hil.report import CellResult, Figure
+from hil.report import Figure
 from hil.runner import run_matrix
 
 # ------------------------------------------------------------------------------------------ the fake robot
 
 SCENARIO_NAMES = ("ok", "fail", "hang", "stubborn", "crash", "raise", "children")
-FAULT_NAMES = ("none", "glitch")
 
 
 @dataclass(frozen=True)
-class FakeSpec:
-    scenario: str
-    fault: str = "none"
-    seed: int = 0
+class FakeParams:
     sleep_s: float = 0.0
     value: float = 1.0
     record: str = ""   # a file each run appends its cell folder's name to
     token: str = ""    # an argument of the child processes, to find them
-
-    @property
-    def name(self) -> str:
-        return f"fake-{self.scenario}"
-
-
-def cell_spec(scenario: str, fault: str = "none", seed: int = 0, params: dict | None = None,
-              fault_params: dict | None = None) -> FakeSpec:
-    if scenario not in SCENARIO_NAMES:
-        raise ValueError(f"unknown scenario {scenario!r}")
-    if fault not in FAULT_NAMES:
-        raise ValueError(f"unknown fault {fault!r}")
-    unknown = set(params or {}) - {"sleep_s", "value", "record", "token"}
-    if unknown:
-        raise ValueError(f"unknown parameter(s) {', '.join(sorted(unknown))}")
-    return FakeSpec(scenario, fault, seed, **(params or {}))
 
 
 def _png(width: int = 4, height: int = 3) -> bytes:
@@ -74,46 +54,69 @@ def _png(width: int = 4, height: int = 3) -> bytes:
             + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b""))
 
 
-def run_cell(out_dir: Path, spec: FakeSpec, progress: Callable[[str], None] = print) -> CellResult:
-    started = time.time()
-    if spec.record:
-        with open(spec.record, "a") as f:
-            f.write(out_dir.name + "\n")
-    progress(f"fake {spec.scenario} starting in {out_dir}")
-    if spec.scenario == "crash":
-        os._exit(3)
-    if spec.scenario == "raise":
-        raise RuntimeError("fake failure inside run_cell")
-    if spec.scenario == "stubborn":
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    children: list[ManagedProcess | None] = []
-    if spec.scenario in ("hang", "stubborn", "children"):
-        for i in range(2):
-            children.append(ManagedProcess(f"child{i}", [sys.executable, "-c", "import time; time.sleep(600)",
-                                                         spec.token or "fake-child"], out_dir / f"child{i}.log"))
-        (out_dir / "children.pids").write_text(" ".join(str(c.pid) for c in children if c is not None))
-    if spec.scenario in ("hang", "stubborn"):
-        progress(f"fake {spec.scenario}: hanging")
-        while True:
-            time.sleep(0.2)
-    time.sleep(spec.sleep_s)
-    logs: dict[str, str] = {}
-    stop_all(children, logs)
-    (out_dir / "plot.png").write_bytes(_png())
-    if spec.fault == "glitch":
-        (out_dir / "faults.json").write_text(json.dumps([{"kind": "drop_bytes", "start_s": 1.0, "end_s": 2.5,
-                                                          "dropped": 7}]))
-    limit = 0.0 if spec.scenario == "fail" else 10.0
-    figures = [Figure("value", spec.value + spec.seed, "m", limit, description="the spec's value plus the seed"),
-               Figure("started", started, "s"), Figure("ended", time.time(), "s")]
-    return CellResult(name=spec.name, robot="fake", scenario=spec.scenario, fault=spec.fault, figures=figures,
-                      plots=[out_dir / "plot.png"], logs={"fake log": f"fake {spec.scenario} done"},
-                      duration_s=time.time() - started)
+_FAKE_SIM = ("import json, sys, time; json.dump({'fake': 'loopback'}, open(sys.argv[1], 'w')); "
+             "time.sleep(600)")
 
 
-class FakeHarness(LegacyHarness):
+class FakeHarness(RobotHarness):
+    """A robot whose simulator writes its endpoints and sleeps, whose daemon is the idle control, and
+    whose scenarios misbehave on purpose: fail, hang, ignore SIGTERM, crash, raise, start children."""
+
     robot = "fake"
-    module = __name__
+    Params = FakeParams
+    scenarios: ClassVar[dict[str, str]] = {name: f"the runner's {name} case" for name in SCENARIO_NAMES}
+
+    def faults(self) -> dict[str, CatalogueFault]:
+        return {"glitch": CatalogueFault("glitch", "fake", "bytes dropped", (("drop_bytes", {}),), 1.0, 1.5)}
+
+    def simulator_argv(self, run: CellRun) -> list[str]:
+        return [sys.executable, "-c", _FAKE_SIM, str(run.out_dir / "endpoints.json")]
+
+    def daemon_config(self, run: CellRun, endpoints: dict[str, Any]) -> str:
+        return ""
+
+    def daemon_argv(self, run: CellRun, config_path: Path) -> list[str]:
+        return self.control_argv(run, "idle", config_path)
+
+    def run_scenario(self, run: CellRun) -> None:
+        scenario, p, out_dir, progress = run.spec.scenario, run.params, run.out_dir, run.progress
+        run.extra["started"] = time.time()
+        if p.record:
+            with open(p.record, "a") as f:
+                f.write(out_dir.name + "\n")
+        progress(f"fake {scenario} starting in {out_dir}")
+        if scenario == "crash":
+            os._exit(3)
+        if scenario == "raise":
+            raise RuntimeError("fake failure inside run_cell")
+        if scenario == "stubborn":
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        children: list[ManagedProcess | None] = []
+        if scenario in ("hang", "stubborn", "children"):
+            for i in range(2):
+                children.append(ManagedProcess(f"child{i}", [sys.executable, "-c", "import time; time.sleep(600)",
+                                                             p.token or "fake-child"], out_dir / f"child{i}.log"))
+            (out_dir / "children.pids").write_text(" ".join(str(c.pid) for c in children if c is not None))
+        if scenario in ("hang", "stubborn"):
+            progress(f"fake {scenario}: hanging")
+            while True:
+                time.sleep(0.2)
+        time.sleep(p.sleep_s)
+        stop_all(children, {})
+        progress(f"fake {scenario} done")
+
+    def judge(self, run: CellRun) -> list[Figure]:
+        if run.spec.fault == "glitch":
+            (run.out_dir / "faults.json").write_text(json.dumps([{"kind": "drop_bytes", "start_s": 1.0,
+                                                                  "end_s": 2.5, "dropped": 7}]))
+        limit = 0.0 if run.spec.scenario == "fail" else 10.0
+        return [Figure("value", run.params.value + run.spec.seed, "m", limit,
+                       description="the spec's value plus the seed"),
+                Figure("started", run.extra["started"], "s"), Figure("ended", time.time(), "s")]
+
+    def plot(self, run: CellRun) -> list[Path]:
+        (run.out_dir / "plot.png").write_bytes(_png())
+        return [run.out_dir / "plot.png"]
 
 
 register_robot("fake", f"{__name__}:FakeHarness")

@@ -255,3 +255,67 @@ def test_garbage_datagrams_do_not_disturb_the_link(rig_factory) -> None:
     rig.client.wait_for(rig.client.armed, 2.0, "armed")
     rig.client.wait_for_position(2.0)
     assert rig.client.link_alive()
+
+
+def test_a_spoofed_datagram_neither_redirects_the_setpoints_nor_gets_parsed(rig_factory) -> None:
+    """udpin binds the peer of the autopilot's first heartbeat: a datagram from another port (a
+    spoofed heartbeat of the autopilot's own ids) is refused and counted, and the setpoint stream
+    keeps reaching the autopilot and only it."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    rig = rig_factory()
+    _ready(rig)
+    peer = rig.client.peer
+    assert peer is not None and peer[0] == "127.0.0.1"
+    port = int(rig.client.config.connection.rsplit(":", 1)[1])
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as spoofer:
+        spoofer.bind(("127.0.0.1", 0))
+        spoofer.settimeout(0.05)
+        fake = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        beat = fake.heartbeat_encode(2, 12, 0, 0, 4).pack(fake)  # the autopilot's ids, from another port
+        for _ in range(5):
+            spoofer.sendto(beat, ("127.0.0.1", port))
+        rig.client.set_setpoint(Setpoint(position=(0.0, 0.0, -1.0), yaw=0.0, type_mask=TYPE_MASK_POSITION_YAW))
+        rig.client.start_setpoint_stream()
+        before = rig.autopilot.setpoints_accepted
+        time.sleep(0.5)
+        received = 0
+        with pytest.raises(TimeoutError):
+            while True:
+                spoofer.recv(2048)
+                received += 1
+    assert received == 0, "the daemon sent to the spoofer"
+    assert rig.autopilot.setpoints_accepted - before >= 10, "the setpoints must still reach the autopilot"
+    assert rig.client.datagrams_refused() >= 5
+    assert rig.client.peer == peer
+    assert rig.client.heartbeat_age() < 1.5 and rig.client.mode() is not None
+
+
+def test_a_configured_peer_is_the_only_one_accepted(rig_factory) -> None:
+    with pytest.raises(ValueError, match="peer must be HOST:PORT"):
+        MavlinkConfig(connection="udpin:127.0.0.1:14540", peer="localhost")
+    port = free_udp_port()
+    client = MavlinkClient(MavlinkConfig(connection=f"udpin:127.0.0.1:{port}", peer="127.0.0.1:9")).open()
+    try:
+        autopilot = SimulatedAutopilot(PointMassVehicle(), f"udpout:127.0.0.1:{port}")
+        for _ in range(3):
+            autopilot.step()
+            time.sleep(0.05)
+        time.sleep(0.2)
+        assert client.telemetry("HEARTBEAT") is None  # the autopilot is not the configured peer
+        assert client.datagrams_refused() >= 1
+        autopilot.close()
+    finally:
+        client.close()
+
+
+def test_typed_telemetry_values(rig_factory) -> None:
+    rig = rig_factory()
+    _ready(rig)
+    rig.client.wait_for(lambda: rig.client.battery() is not None, 3.0, "SYS_STATUS")
+    position, attitude, battery = rig.client.position_velocity_ned(), rig.client.attitude(), rig.client.battery()
+    assert position is not None and attitude is not None and battery is not None
+    assert abs(position.down_m) < 0.05 and abs(position.north_mps) < 0.05
+    assert math.isfinite(attitude.yaw_rad) and abs(attitude.roll_rad) < 0.01
+    assert battery.voltage_v == pytest.approx(16.2, abs=0.01) and battery.remaining == pytest.approx(1.0)
+    assert position.received <= time.monotonic()

@@ -211,7 +211,7 @@ def _sim_endpoint() -> Iterator[str]:
 
 def _sim_process_endpoint() -> Iterator[str]:
     """The simulator as its own process, started as deployed (``jetbridge sim mwor``)."""
-    from hil.mwor_run import jetbridge_command
+    from hil.engine import jetbridge_command
     from hil.process import ManagedProcess, wait_for_endpoints
 
     with tempfile.TemporaryDirectory() as tmp:

@@ -94,3 +94,52 @@ def test_no_autopilot_exits_3(tmp_path: Path) -> None:
 def test_unknown_command_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match="backflip"):
         config_from_dict({"flight": {"script": ["forward", "backflip"]}}, QuadConfig)
+
+
+def _silence_when(pilot: SimulatedAutopilot, health: Path, phase: str, seconds: float) -> threading.Thread:
+    """Make the autopilot's link dead both ways for ``seconds`` once the daemon reports ``phase``."""
+    def silence() -> None:
+        import time
+
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline:
+            with contextlib.suppress(OSError, ValueError):
+                if json.loads(health.read_text()).get("phase", "").startswith(phase):
+                    break
+            time.sleep(0.02)
+        pilot.responsive = False
+        time.sleep(seconds)
+        pilot.responsive = True
+
+    thread = threading.Thread(target=silence, daemon=True)
+    thread.start()
+    return thread
+
+
+@pytest.mark.parametrize(("phase", "seconds"), [
+    ("taking off", 2.0), pytest.param("command 1", 2.0, marks=pytest.mark.slow), ("command 1", 4.0)])
+def test_a_lost_link_in_flight_ends_the_mission_landed_exit_5(autopilot, tmp_path: Path, phase: str,
+                                                               seconds: float) -> None:
+    """In the takeoff or in offboard flight, shorter or longer than the 3 s link timeout: the daemon
+    stops its stream, waits for the link, commands the landing and exits 5, landed and disarmed."""
+    pilot, vehicle, port = autopilot
+    config = _config(port, tmp_path, ("forward", "forward", "forward"))
+    thread = _silence_when(pilot, tmp_path / "health.json", phase, seconds)
+    assert run(config) == 5
+    thread.join(1.0)
+    assert vehicle.state().landed and not pilot.armed
+    # a land command, or a disarm when the link came back with the vehicle still on the ground
+    safe = [r for r in pilot.command_log if r.command == 21 or (r.command == 400 and r.params[0] == 0.0)]
+    assert safe, [(r.command, r.params[0]) for r in pilot.command_log]
+    health = json.loads((tmp_path / "health.json").read_text())
+    assert health["state"] == "finalized" and health["realtime"]["policy"] in ("fifo", "other")
+
+
+def test_takeoff_that_never_reaches_its_height_exits_7_landed(autopilot, tmp_path: Path) -> None:
+    pilot, vehicle, port = autopilot
+    vehicle.hold_in_place(vehicle.state().position)
+    config = _config(port, tmp_path, ("stop",))
+    config = QuadConfig(link=config.link, flight=FlightConfig(script=("stop",), takeoff_timeout_s=2.0),
+                        commands=config.commands, output=config.output)
+    assert run(config) == 7
+    assert vehicle.state().landed and not pilot.armed

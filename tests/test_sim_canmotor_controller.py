@@ -402,8 +402,11 @@ def test_fuzz_garbage_never_acted_on(frames: list[can.Message]) -> None:
             or any(isinstance(v, float) and not math.isfinite(v) for v in frame.signals.values())
         )
         before, rejected = _snapshot(ctl), ctl.frames_rejected
+        rebooting = ctl.is_rebooting  # a rebooting controller rejects every frame of its own (counted)
         out = ctl.handle_frame(msg, now)
-        if garbage:
+        if rebooting and mine:
+            assert ctl.frames_rejected == rejected + 1
+        elif garbage:
             assert ctl.frames_rejected == rejected + 1
             assert _snapshot(ctl) == before
             assert all(not o.is_remote_frame and o.arbitration_id >> 5 == NODE for o in out)

@@ -431,7 +431,39 @@ def test_silent_imu_idles_both(monkeypatch: pytest.MonkeyPatch) -> None:
         assert daemon.fault is not None and daemon.fault.startswith("IMU silent")
         assert all(sim.controllers[n].axis_state == AxisState.IDLE for n in (0, 1))
         idle_at = min(e["t"] for e in sim.axis_events if e["axis_state"] == int(AxisState.IDLE))
-        assert idle_at - sim.wall_of(t0) < 0.1 + 0.05
+        assert idle_at - sim.wall_of(t0) < daemon.config.imu.max_age_s + 0.05
+
+
+def test_imu_age_limit_is_missed_periods_plus_transport() -> None:
+    imu = ImuConfig()
+    assert imu.max_age_s == pytest.approx(8 / 100.0 + 0.07)
+    assert ImuConfig(timeout_s=0.2).max_age_s == 0.2
+    assert ImuConfig(rate_hz=200.0, missed_periods=4.0, transport_allowance_s=0.0).max_age_s == pytest.approx(0.02)
+
+
+def test_frozen_imu_idles_both() -> None:
+    """The IMU keeps sending (fresh frames, counters advancing) but repeats one reading: after
+    ``frozen_after_s`` the daemon declares the IMU frozen and idles both axes."""
+    with lockstep(trajectory=TrajectoryConfig(kind="line", length=5.0)) as (clock, sim, daemon):
+        daemon.start()
+        _run(daemon, clock, 3.0)
+        assert daemon.fault is None  # the gyroscope's noise: a live IMU never counts as frozen
+        sim.imu.stuck = True
+        t0 = clock.now()
+        _run(daemon, clock, 1.0)
+        assert daemon.fault is not None and daemon.fault.startswith("IMU frozen"), daemon.fault
+        idle_at = min(e["t"] for e in sim.axis_events if e["axis_state"] == int(AxisState.IDLE))
+        frozen_after = daemon.config.imu.frozen_after_s
+        assert frozen_after is not None
+        assert idle_at - sim.wall_of(t0) < frozen_after + 0.05
+
+
+def test_resting_imu_with_noise_is_not_frozen() -> None:
+    """Holding the start for 2 s (orientation constant): the rates' noise keeps the IMU alive."""
+    with lockstep(control=ControlConfig(start_delay_s=2.0)) as (clock, _sim, daemon):
+        daemon.start()
+        _run(daemon, clock, 2.0)
+        assert daemon.fault is None
 
 
 def test_absent_imu_and_absent_nodes_are_clear_errors(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -457,3 +489,57 @@ def test_balance_needs_the_fan_tilt(monkeypatch: pytest.MonkeyPatch) -> None:
         _run(daemon, clock, 4.0)
         assert daemon.fault is None and daemon.last_command is not None
         assert daemon.last_command.e_phi_deg is not None
+
+
+def test_a_held_shell_stays_put_while_the_wheels_turn() -> None:
+    """body_stuck: the shell's centre held by a constraint; the wheels turn (the torque-limited motors
+    swing the car up inside the held shell), the encoders count."""
+    from sim_backends.sphere_world import SphereWorld, SphereWorldConfig
+
+    with SphereWorld(SphereWorldConfig()) as world:
+        world.set_wheel_speeds(1.0, 1.0)
+        world.step(1.0)
+        world.hold_shell(True)
+        assert world.shell_held
+        held = world.pose()
+        turns = world.wheel_state("left").position
+        world.step(2.0)
+        assert math.hypot(world.pose().x - held.x, world.pose().y - held.y) < 0.01
+        assert world.wheel_state("left").position - turns > 0.05  # the wheels turn, swinging the car up
+        assert abs(world.ball_state().car_pitch) > 0.2
+        world.hold_shell(False)
+        world.step(1.0)
+        assert world.pose().x - held.x > 0.1  # released: it rolls again
+
+
+def test_the_simulator_records_the_scenario_start(tmp_path: Path) -> None:
+    from onboard.runtime.telemetry import read_telemetry
+
+    clock = SimClock()
+    sim = LockstepSphereSimulator(clock, SphereSimConfig.for_run(), record=tmp_path / "sim.mcap")
+    try:
+        clock.advance(0.1)
+        sim.faults.start_at(clock.now())
+        clock.advance(0.1)
+    finally:
+        sim.close()
+    starts = [r.payload for r in read_telemetry(tmp_path / "sim.mcap") if r.topic == "/sim/scenario"]
+    assert len(starts) == 1 and starts[0]["t_wall"] == pytest.approx(sim.wall_of(0.1))
+
+
+def test_the_receiver_measures_how_long_readings_repeat() -> None:
+    clock = SimClock()
+    receiver = ImuReceiver(clock)
+
+    def rates(x: float, counter: int) -> None:
+        receiver.handle(imu.to_message(imu.RATES, Counter=counter % 256, Status=VALID, Rate_X=x, Rate_Y=0.0,
+                                       Rate_Z=0.0))
+        clock.advance(0.01)
+
+    rates(0.001, 0)
+    for k in range(1, 31):  # the same values, fresh frames (the counter advances)
+        rates(0.002, k)
+    assert receiver.snapshot().unchanged_s(imu.RATES) == pytest.approx(0.29, abs=1e-6)
+    assert receiver.snapshot().unchanged_s(imu.ORIENTATION) == 0.0  # none received
+    rates(0.003, 31)
+    assert receiver.snapshot().unchanged_s(imu.RATES) == 0.0

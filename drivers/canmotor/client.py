@@ -122,9 +122,16 @@ class StateNotConfirmedError(CanMotorError):
 
 
 def open_bus(config: CanBusConfig) -> can.BusABC:
-    """Open the python-can bus ``config`` names; BusOpenError (with the cause) when it cannot."""
+    """Open the python-can bus ``config`` names; BusOpenError (with the cause) when it cannot.
+    ``slcan`` opens :class:`drivers.canmotor.slcan_reader.SlcanBus` (python-can's, read in whole reads)."""
     try:
-        return can.Bus(**config.bus_kwargs())
+        kwargs = config.bus_kwargs()
+        if kwargs.get("interface") == "slcan":  # python-can's slcan with a reader that takes whole reads
+            from drivers.canmotor.slcan_reader import SlcanBus
+
+            kwargs.pop("interface")
+            return SlcanBus(**kwargs)
+        return can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
         raise BusOpenError(f"cannot open CAN bus {config.describe()}: {type(exc).__name__}: {exc}") from exc
 
@@ -514,12 +521,17 @@ class CanMotorClient:
             axis.setpoint, axis.torque_ff = velocity, torque
             return axis.streaming
 
-    def send_velocities(self, now: float | None = None) -> int:
+    def send_velocities(self, now: float | None = None, hold_off_s: float = 0.0) -> int:
         """Send Set_Input_Vel to every streamed axis now (s, the clock's by default) and restart
         their periods from ``now``; returns the frames sent. BusSendError after trying all when a
-        send failed. Works in both modes; nothing is sent while the stream is stopped."""
+        send failed. Works in both modes; nothing is sent while the stream is stopped.
+        ``hold_off_s`` (s, ≥ 0) delays the stream's next own frame by that much beyond one period:
+        a control loop that sends every period itself keeps the stream as a fallback that steps in
+        only when the loop is late by more than ``hold_off_s``."""
         now = self._clock.now() if now is None else now
-        return self._send_feeds(now, only_due=False, raise_errors=True)
+        if not hold_off_s >= 0.0:
+            raise ValueError(f"hold_off_s must be >= 0, got {hold_off_s!r}")
+        return self._send_feeds(now, only_due=False, raise_errors=True, hold_off_s=hold_off_s)
 
     def service(self, now: float | None = None) -> int:
         """Lock step: receive every waiting frame, send the setpoints that are due at ``now`` (s),
@@ -1002,7 +1014,8 @@ class CanMotorClient:
         self._send(msg, name)
         return seq
 
-    def _send_feeds(self, now: float, *, only_due: bool, raise_errors: bool, nodes: Sequence[int] | None = None) -> int:
+    def _send_feeds(self, now: float, *, only_due: bool, raise_errors: bool, nodes: Sequence[int] | None = None,
+                    hold_off_s: float = 0.0) -> int:
         """Set_Input_Vel to the streamed axes (all of ``nodes``, or those due at ``now``)."""
         batch: list[can.Message] = []
         with self._lock:
@@ -1017,7 +1030,7 @@ class CanMotorClient:
                     continue
                 due = axis.next_feed if only_due and axis.next_feed is not None else now
                 due += period
-                axis.next_feed = due if due > now else now + period  # a late stream restarts its grid
+                axis.next_feed = (due if due > now else now + period) + hold_off_s  # a late stream restarts its grid
                 axis.last_feed = now
                 batch.append(
                     protocol.to_message(node, "Set_Input_Vel", Input_Vel=axis.setpoint, Input_Torque_FF=axis.torque_ff)

@@ -26,7 +26,10 @@ of a signal's range (the raw −32768 "not available" included) and reserved sta
 
 :class:`ImuReceiver` keeps the latest reading of each message with its receive time (its clock,
 s) and counts frames received, lost and repeated (from the counter), not valid (status),
-and rejected (per reason); it never acts on a rejected frame. :class:`ImuTap` is a python-can bus
+and rejected (per reason); it never acts on a rejected frame. It also tracks how long each
+message's values have stayed bit-identical (``ImuSnapshot.unchanged_s``): a live sensor's noise
+changes its gyroscope readings every frame, so a long run of identical readings is a frozen
+sensor (fresh frames, advancing counters, stale values). :class:`ImuTap` is a python-can bus
 over the real one that hands the IMU's frames to a receiver and passes every other frame on,
 so a :class:`~drivers.canmotor.client.CanMotorClient` on the tap sees only the motors' traffic.
 
@@ -43,7 +46,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from types import MappingProxyType
 
@@ -281,6 +284,13 @@ class ImuSnapshot:
     orientation: Orientation | None
     rates: Rates | None
     fan: FanTilt | None
+    #: per message: for how long (s) its readings have been bit-identical, up to the latest one
+    unchanged: Mapping[str, float] = field(default_factory=dict)
+
+    def unchanged_s(self, name: str) -> float:
+        """How long (s) the readings of ``name`` have repeated the same values exactly (0: the
+        latest differs from the one before; a live sensor's noise changes every reading)."""
+        return float(self.unchanged.get(name, 0.0))
 
     def age_s(self, name: str) -> float:
         reading = {ORIENTATION: self.orientation, RATES: self.rates, FAN_TILT: self.fan}[name]
@@ -332,6 +342,8 @@ class ImuReceiver:
         self._last_status: dict[str, int] = {}
         self._last_rejection = ""
         self._last_log: dict[str, float] = {}
+        self._last_values: dict[str, tuple[float, ...]] = {}
+        self._changed_at: dict[str, float] = {}
 
     def is_imu_frame(self, msg: can.Message) -> bool:
         """True for a frame of the IMU's id block (what :meth:`handle` consumes)."""
@@ -372,6 +384,10 @@ class ImuReceiver:
                 usable = True
                 self._received[name] += 1
                 s = frame.signals
+                values = tuple(float(v) for k, v in s.items() if k not in ("Counter", "Status"))
+                if self._last_values.get(name) != values:
+                    self._last_values[name] = values
+                    self._changed_at[name] = now
                 if name == ORIENTATION:
                     self._orientation = Orientation(float(s["Roll"]), float(s["Pitch"]), float(s["Yaw"]), now)
                 elif name == RATES:
@@ -387,7 +403,11 @@ class ImuReceiver:
         """The latest usable readings at ``now`` (s, the clock's by default)."""
         now = self.clock.now() if now is None else now
         with self._lock:
-            return ImuSnapshot(now, self._orientation, self._rates, self._fan)
+            unchanged = {}
+            for name, reading in ((ORIENTATION, self._orientation), (RATES, self._rates), (FAN_TILT, self._fan)):
+                if reading is not None and name in self._changed_at:
+                    unchanged[name] = max(0.0, reading.received_at - self._changed_at[name])
+            return ImuSnapshot(now, self._orientation, self._rates, self._fan, MappingProxyType(unchanged))
 
     def counters(self) -> ImuCounters:
         with self._lock:

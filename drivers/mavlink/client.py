@@ -7,11 +7,19 @@ COMMAND_LONG with retries until their COMMAND_ACK; unused parameters are NaN, as
 
 The connection is a pymavlink string: a serial device on the robot (``/dev/ttyTHS2,921600``),
 ``udpin:127.0.0.1:14540`` against a simulator (PX4's simulators send to that port).
+
+A ``udpin`` link is bound to one peer: the configured ``peer`` ("HOST:PORT"), or else the source
+address of the first datagram that carries the autopilot's HEARTBEAT. Datagrams from any other
+address are refused (not parsed, counted in ``LinkStats.datagrams_refused``) and everything this
+side sends goes to the bound peer only, so one spoofed packet can neither inject messages nor
+redirect the setpoint stream. Until the peer is bound nothing is sent.
 """
 
 from __future__ import annotations
 
+import errno
 import math
+import socket
 import struct
 import threading
 import time
@@ -36,6 +44,7 @@ from drivers.mavlink.errors import (
 )
 from drivers.mavlink.px4 import Px4Mode, mode_from_custom
 from drivers.mavlink.signing import load_signing_key
+from drivers.mavlink.telemetry import Attitude, Battery, Distance, PositionVelocityNed
 from drivers.mavlink.tlog import TlogWriter
 
 log = get_logger(__name__)
@@ -96,6 +105,7 @@ class MavlinkConfig:
     signing_key_file: str | None = None
     signing_link_id: int = 0
     tlog_path: str | None = None
+    peer: str | None = None
 
     def __post_init__(self) -> None:
         if not self.connection:
@@ -111,6 +121,58 @@ class MavlinkConfig:
             raise ValueError("command_timeout_s and link_timeout_s must be positive, command_retries >= 1")
         if not 0 <= self.signing_link_id <= 255:
             raise ValueError("signing_link_id must be 0..255")
+        if self.peer is not None:
+            parse_peer(self.peer)
+
+
+def parse_peer(text: str) -> tuple[str, int]:
+    """("HOST", PORT) of a "HOST:PORT" peer address (an IPv4 address); ValueError otherwise."""
+    host, sep, port = text.rpartition(":")
+    try:
+        number = int(port)
+        socket.inet_aton(host)
+    except (ValueError, OSError):
+        number = -1
+    if not sep or not host or not 1 <= number <= 65535:
+        raise ValueError(f"peer must be HOST:PORT with an IPv4 host, got {text!r}")
+    return host, number
+
+
+class UdpPeerFilter:
+    """Binds a pymavlink ``udpin`` connection to one peer (see the module docstring): replaces the
+    connection's ``recv`` so that datagrams from other addresses are refused, and keeps its list of
+    destinations at the bound peer alone. ``bind(address)`` binds it (the first call counts)."""
+
+    def __init__(self, conn: Any, peer: tuple[str, int] | None = None) -> None:
+        self._conn = conn
+        self.peer: tuple[str, int] | None = None
+        self.refused = 0
+        self.last_source: tuple[str, int] | None = None
+        conn.clients = set()
+        conn.recv = self.recv
+        if peer is not None:
+            self.bind(peer)
+
+    def bind(self, address: tuple[str, int]) -> None:
+        if self.peer is None:
+            self.peer = (str(address[0]), int(address[1]))
+            self._conn.clients = {self.peer}
+            self._conn.clients_last_alive = {self.peer: time.time()}
+
+    def recv(self, n: int | None = None) -> bytes | str:
+        try:
+            data, source = self._conn.port.recvfrom(65535)
+        except OSError as exc:
+            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                return ""
+            raise
+        if self.peer is not None and source != self.peer:
+            self.refused += 1
+            return ""
+        self.last_source = source
+        if self.peer is not None:
+            self._conn.clients_last_alive[self.peer] = time.time()
+        return data
 
 
 @dataclass(frozen=True)
@@ -148,6 +210,8 @@ class LinkStats:
 
     messages_received: int = 0
     setpoints_sent: int = 0
+    #: datagrams from an address other than the bound peer (udpin links), refused unparsed
+    datagrams_refused: int = 0
     heartbeats_sent: int = 0
     commands_sent: int = 0
     command_retries: int = 0
@@ -176,6 +240,7 @@ class MavlinkClient:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self.stats = LinkStats()
+        self._peer_filter: UdpPeerFilter | None = None
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=100)
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -184,6 +249,10 @@ class MavlinkClient:
             return self
         self._conn = self._connect(self.config.connection, source_system=self.config.system_id,
                                    source_component=self.config.component_id, dialect="common")
+        self._peer_filter = None
+        if self.config.connection.startswith("udpin:") and hasattr(self._conn, "port"):
+            peer = parse_peer(self.config.peer) if self.config.peer else None
+            self._peer_filter = UdpPeerFilter(self._conn, peer)
         if self.config.signing_key_file:
             key = load_signing_key(self.config.signing_key_file)
             self._conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=None,
@@ -245,6 +314,14 @@ class MavlinkClient:
         self.stats.messages_received += 1
         source = (message.get_srcSystem(), message.get_srcComponent())
         from_autopilot = source == (self.config.autopilot_system, self.config.autopilot_component)
+        peer_filter = self._peer_filter
+        if peer_filter is not None:
+            self.stats.datagrams_refused = peer_filter.refused
+            if peer_filter.peer is None:
+                if not (from_autopilot and kind == "HEARTBEAT") or peer_filter.last_source is None:
+                    return  # nothing counts before the autopilot's first heartbeat names the peer
+                peer_filter.bind(peer_filter.last_source)
+                log.info("MAVLink peer bound", extra={"peer": f"{peer_filter.peer[0]}:{peer_filter.peer[1]}"})
         with self._state_lock:
             if from_autopilot:
                 self._last_from_autopilot = now
@@ -307,6 +384,26 @@ class MavlinkClient:
         with self._state_lock:
             return self._telemetry.get(kind)
 
+    def _typed(self, kind: str, build: Callable[[Any, float], Any]) -> Any:
+        stamped = self.telemetry(kind)
+        return None if stamped is None else build(stamped.value, stamped.received)
+
+    def position_velocity_ned(self) -> PositionVelocityNed | None:
+        """The latest local position and velocity (None before the first)."""
+        return self._typed("LOCAL_POSITION_NED", PositionVelocityNed.from_message)
+
+    def attitude(self) -> Attitude | None:
+        """The latest attitude (None before the first)."""
+        return self._typed("ATTITUDE", Attitude.from_message)
+
+    def battery(self) -> Battery | None:
+        """The latest battery state (None before the first SYS_STATUS)."""
+        return self._typed("SYS_STATUS", Battery.from_message)
+
+    def distance(self) -> Distance | None:
+        """The latest range finder reading (None before the first)."""
+        return self._typed("DISTANCE_SENSOR", Distance.from_message)
+
     def heartbeat_age(self) -> float:
         beat = self.telemetry("HEARTBEAT")
         return math.inf if beat is None else beat.age()
@@ -315,6 +412,15 @@ class MavlinkClient:
         """Seconds since the last message of any kind from the autopilot (inf: none yet)."""
         with self._state_lock:
             return time.monotonic() - self._last_from_autopilot
+
+    @property
+    def peer(self) -> tuple[str, int] | None:
+        """The bound peer of a udpin link (None: not bound yet, or not a udpin link)."""
+        return None if self._peer_filter is None else self._peer_filter.peer
+
+    def datagrams_refused(self) -> int:
+        """Datagrams refused because they came from another address than the bound peer."""
+        return 0 if self._peer_filter is None else self._peer_filter.refused
 
     def link_alive(self) -> bool:
         """The autopilot was heard within ``link_timeout_s``: heartbeats at 1 Hz alone would make a

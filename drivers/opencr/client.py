@@ -17,12 +17,13 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TypeVar
+from typing import Self, TypeVar
 
 import numpy as np
 from dynamixel_sdk import COMM_PORT_BUSY, COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS
 from numpy.typing import NDArray
 
+from drivers.base import DriverClient
 from drivers.opencr import control_table as ct
 from drivers.opencr.errors import (
     HARDWARE_ALERT_BIT,
@@ -215,7 +216,7 @@ class _StatsBook:
             return out
 
 
-class OpenCRClient:
+class OpenCRClient(DriverClient):
     """Host side of the MWOR OpenCR.
 
     ``response_timeout_s`` is how long a transaction waits for the status packet beyond the
@@ -276,6 +277,7 @@ class OpenCRClient:
 
     @property
     def is_open(self) -> bool:
+        """True between ``open()`` and ``close()``; False once the port is lost (until ``reopen``)."""
         return self._port is not None
 
     @property
@@ -288,13 +290,14 @@ class OpenCRClient:
         """The last heartbeat byte sent (0..255)."""
         return self._heartbeat
 
-    def open(self) -> None:
-        """Open the serial port (no-op when open); PortLostError when it cannot be opened."""
+    def open(self) -> Self:
+        """Open the serial port (no-op when open) and return the client; PortLostError when it
+        cannot be opened."""
         if not self._lock.acquire(timeout=self._lock_timeout_s):
             raise CommError(COMM_PORT_BUSY, f"open: lock not free within {self._lock_timeout_s} s")
         try:
             if self._port is not None:
-                return
+                return self
             port = BlockingPortHandler(self._path, response_timeout_s=self._response_timeout_s)
             try:
                 ok = port.setBaudRate(self._baudrate)
@@ -306,6 +309,7 @@ class OpenCRClient:
             self._lost = False
         finally:
             self._lock.release()
+        return self
 
     def close(self) -> None:
         """Close the port (waits at most ``lock_timeout_s`` for a running transaction)."""
@@ -346,13 +350,6 @@ class OpenCRClient:
                 delay = min(2.0 * delay, max_backoff_s)
         self.close()
         raise PortLostError(f"reopen {self._path} failed after {attempts} attempts: {last}") from last
-
-    def __enter__(self) -> OpenCRClient:
-        self.open()
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
 
     # --- transactions ------------------------------------------------------------------
     def identify(self) -> DeviceIdentity:

@@ -1,4 +1,8 @@
-"""Errors of the OpenCR client: communication results, device error bytes, identity, lost port."""
+"""Errors of the OpenCR client: communication results, device error bytes, identity, lost port.
+
+Every one derives from :class:`OpenCRError`, itself a :class:`drivers.base.DriverError`; a lost port
+is a :class:`drivers.base.LinkLostError` (the driver contract, ``drivers.base``).
+"""
 
 from __future__ import annotations
 
@@ -13,6 +17,8 @@ from dynamixel_sdk import (
     COMM_TX_ERROR,
     COMM_TX_FAIL,
 )
+
+from drivers.base import DriverError, LinkLostError
 
 #: dynamixel-sdk COMM_* result code → (name, meaning).
 COMM_RESULTS: dict[int, tuple[str, str]] = {
@@ -40,7 +46,7 @@ DEVICE_ERRORS: dict[int, str] = {
 }
 
 
-class OpenCRError(Exception):
+class OpenCRError(DriverError):
     """Base of every error the OpenCR client raises."""
 
 
@@ -87,5 +93,5 @@ class IdentityError(OpenCRError):
     """The device is not an MWOR OpenCR table (model number, model_information or firmware)."""
 
 
-class PortLostError(OpenCRError):
+class PortLostError(OpenCRError, LinkLostError):
     """The serial port is gone (unplugged, hung up, I/O error); call ``reopen()``."""

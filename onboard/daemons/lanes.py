@@ -15,8 +15,10 @@ Outputs per frame: ``/lanes/frame`` in the telemetry log (MCAP; geometry, offset
 confidence, departure state, offset rate, TTLC, stage times, dropped-frame count), the same as a
 JSON line in ``output.jsonl``, an overlay video (``output.overlay_video``), and ``/lanes/departure``
 at every change of the warning. The health file carries frames, drops, the processing rate,
-the latency (p50/p95 of the last frames) and the warning. SIGTERM/SIGINT stop it cleanly (outputs
-closed, health "finalized"). Exit codes: 0 stopped by a signal or at the end of the video, 1 an
+the latency (p50/p95 of the last frames) and the warning. It runs on the one daemon lifecycle
+(``onboard.runtime.lifecycle``: configuring → inactive → active → deactivating → finalized, or
+fault), paced by its source. SIGTERM/SIGINT stop it cleanly (outputs closed, health
+"finalized"). Exit codes: 0 stopped by a signal or at the end of the video, 1 an
 unexpected exception, 2 configuration, outputs or pipeline set-up, 3 the source cannot be opened
 or stops delivering frames.
 """
@@ -25,13 +27,11 @@ from __future__ import annotations
 
 import json
 import math
-import signal
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import FrameType
 from typing import Any, Literal, TextIO
 
 import cv2
@@ -42,9 +42,9 @@ from core.logging import get_logger
 from onboard.perception.lanes.departure import DepartureState
 from onboard.perception.lanes.pipeline import LanePipeline, LaneResult, LanesConfig, LanesSetupError, frame_record
 from onboard.runtime.config import bounded
-from onboard.runtime.daemon import daemon_main, module_cli
-from onboard.runtime.health import HealthReporter
-from onboard.runtime.telemetry import TelemetryWriter
+from onboard.runtime.daemon import OutputConfig, module_cli
+from onboard.runtime.lifecycle import LifecycleDaemon, Phase
+from onboard.runtime.loop import LoopTick
 
 log = get_logger("jetbridge.lanes")
 
@@ -80,16 +80,13 @@ class SourceConfig:
 
 
 @dataclass(frozen=True)
-class LanesOutputConfig:
-    """Where the telemetry log (MCAP), the frame records (JSON lines), the overlay video (mp4v, at
-    ``overlay_fps`` or the source's rate) and the health file go; unset = not written."""
+class LanesOutputConfig(OutputConfig):
+    """Where the telemetry log (MCAP), the health file, the frame records (JSON lines) and the
+    overlay video (mp4v, at ``overlay_fps`` or the source's rate) go; unset = not written."""
 
-    telemetry: Path | None = None
     jsonl: Path | None = None
     overlay_video: Path | None = None
     overlay_fps: float | None = bounded(None, gt=0.0, le=1000.0, doc="overlay video rate (Hz)")
-    health: Path | None = None
-    health_period_s: float = bounded(1.0, gt=0.0, doc="health file period (s)")
 
 
 @dataclass(frozen=True)
@@ -233,31 +230,137 @@ class SequentialReader:
 
 
 # -------------------------------------------------------------------------------------- daemon
-class LanesDaemon:
-    """Processes frames (``step``) and writes the outputs; the caller owns the source and the loop."""
+class LanesDaemon(LifecycleDaemon[LanesDaemonConfig]):
+    """The lanes daemon on the one lifecycle (``onboard.runtime.lifecycle``): configure opens the
+    outputs, the pipeline and the source; activate starts the reader; each step processes the
+    newest frame; deactivate stops the reader; finalize closes the outputs. ``pipeline``: use this
+    one instead of building the configured one."""
 
-    def __init__(self, config: LanesDaemonConfig, pipeline: LanePipeline, source_fps: float,
-                 telemetry: TelemetryWriter | None = None, health: HealthReporter | None = None,
-                 jsonl: TextIO | None = None) -> None:
-        self.config = config
-        self.pipeline = pipeline
-        self.source_fps = source_fps
-        self.telemetry = telemetry
-        self.health = health
-        self.jsonl = jsonl
+    name = "lanes"
+    config_type = LanesDaemonConfig
+
+    def __init__(self, config: LanesDaemonConfig, pipeline: LanePipeline | None = None) -> None:
+        super().__init__(config)
+        self._given_pipeline = pipeline
+        self.pipeline: LanePipeline | None = None
+        self.source_fps = 30.0
+        self.jsonl: TextIO | None = None
         self.frames = 0
         self.dropped = 0
         self.found = 0
         self.warnings = {DepartureState.LEFT.value: 0, DepartureState.RIGHT.value: 0}
-        self.last_error: str | None = None
-        self.stop_requested = False
+        self._capture: cv2.VideoCapture | None = None
+        self._reader: LatestFrameReader | SequentialReader | None = None
         self._latency: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._video: cv2.VideoWriter | None = None
         self._t0 = time.monotonic()
         self._cpu0 = time.process_time()
         self._last_result: LaneResult | None = None
+        self._waited = 0.0
 
-    def step(self, frame: CapturedFrame) -> None:
+    # ------------------------------------------------------------------------------ lifecycle
+    def on_configure(self) -> None:
+        out = self.config.output
+        for path in (out.jsonl, out.overlay_video):
+            if path is not None:
+                path.parent.mkdir(parents=True, exist_ok=True)
+        self.jsonl = open(out.jsonl, "w", encoding="utf-8") if out.jsonl is not None else None  # noqa: SIM115
+        self.pipeline = self._given_pipeline or LanePipeline.from_config(self.config.lanes)
+        self._capture, self.source_fps = open_capture(self.config.source)
+        _warm_up(self.pipeline, self._capture)
+
+    def on_activate(self) -> None:
+        src, capture = self.config.source, self._capture
+        assert capture is not None and self.pipeline is not None
+        if src.live:
+            self._reader = LatestFrameReader(capture)
+        elif src.file_pace == "realtime":
+            self._reader = LatestFrameReader(capture, pace_fps=self.source_fps)
+        else:
+            self._reader = SequentialReader(capture, self.source_fps)
+        self._capture = None  # the reader owns (and releases) it now
+        self._t0, self._cpu0 = time.monotonic(), time.process_time()
+        log.info("running", extra={"endpoint": src.endpoint, "live": src.live, "fps": self.source_fps,
+                                   "method": self.pipeline.method, "camera": self.config.lanes.camera})
+        if self.telemetry is not None:
+            self.telemetry.log("/lanes/event", {"event": "started", "endpoint": src.endpoint, "fps": self.source_fps,
+                                                "method": self.pipeline.method})
+
+    def step(self, tick: LoopTick | None) -> bool | None:
+        """Process the newest frame (waiting up to 0.1 s for one); False at the end of the source."""
+        src, reader = self.config.source, self._reader
+        assert reader is not None
+        if src.max_frames is not None and self.frames >= src.max_frames:
+            log.info("frame limit reached", extra={"max_frames": src.max_frames})
+            return False
+        frame = reader.next(0.1)
+        if frame is None:
+            if reader.ended:
+                if src.live:
+                    raise SourceError(f"camera {src.endpoint} stopped delivering frames")
+                if self.frames == 0:
+                    raise SourceError(f"no frame could be read from {src.endpoint}")
+                log.info("end of the video", extra={"endpoint": src.endpoint})
+                return False
+            self._waited += 0.1
+            if self._waited >= src.frame_timeout_s:
+                raise SourceError(f"no frame from {src.endpoint} for {src.frame_timeout_s:g} s")
+            return None
+        self._waited = 0.0
+        self.process(frame)
+        return None
+
+    def on_deactivate(self) -> None:
+        if self._reader is not None:
+            self._reader.close()
+
+    def on_finalize(self) -> None:
+        try:
+            if self._video is not None:
+                self._video.release()
+                self._video = None
+            if self._capture is not None:
+                self._capture.release()
+                self._capture = None
+            if self._reader is not None:
+                summary = self.summary()
+                log.info("lanes stopped", extra=summary)
+                if self.telemetry is not None:
+                    self.telemetry.log("/lanes/event", {"event": "stopped", **summary})
+                    self.telemetry.log("/lanes/summary", summary)
+        finally:
+            if self.jsonl is not None:
+                self.jsonl.close()
+                self.jsonl = None
+
+    def health_fields(self) -> dict[str, Any]:
+        return self.summary() if self._reader is not None else {}
+
+    def on_error(self, exc: Exception, phase: Phase) -> int:
+        if isinstance(exc, LanesSetupError):
+            self.last_error = str(exc)
+            log.error(f"cannot set up the lane pipeline: {exc}", extra={"error": str(exc)})
+            return 2
+        if isinstance(exc, SourceError):
+            self.last_error = str(exc)
+            if phase == "configure":
+                log.error(f"video source unavailable: {exc}",
+                          extra={"endpoint": self.config.source.endpoint, "error": str(exc)})
+            else:
+                log.error(f"video source lost: {exc}", extra={"error": str(exc)})
+            return 3
+        if isinstance(exc, OSError):
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            log.error(f"cannot write the daemon's outputs: {self.last_error}", extra={"error": self.last_error})
+            return 2
+        self.last_error = "unexpected exception (see the log)"
+        log.exception("lane processing failed")
+        return 1
+
+    # ------------------------------------------------------------------------------ frames
+    def process(self, frame: CapturedFrame) -> None:
+        """Run one frame through the pipeline and write its outputs."""
+        assert self.pipeline is not None
         result = self.pipeline.process(frame.rgb, frame.t_s)
         self.frames += 1
         self.dropped += frame.dropped
@@ -275,7 +378,6 @@ class LanesDaemon:
             self._departure_event(result, frame)
         if self.config.output.overlay_video is not None:
             self._write_overlay(frame.rgb, result)
-        self._publish()
 
     def _departure_event(self, result: LaneResult, frame: CapturedFrame) -> None:
         status = result.departure
@@ -289,6 +391,7 @@ class LanesDaemon:
             self.telemetry.log("/lanes/departure", {"source_frame": frame.index, **status.as_dict()})
 
     def _write_overlay(self, rgb: np.ndarray, result: LaneResult) -> None:
+        assert self.pipeline is not None
         overlay = self.pipeline.draw(rgb, result)
         if self._video is None:
             path = self.config.output.overlay_video
@@ -309,7 +412,7 @@ class LanesDaemon:
         p50, p95 = (np.percentile(latency, [50.0, 95.0]) if latency.size else (None, None))
         wall = time.monotonic() - self._t0
         return {
-            "method": self.pipeline.method,
+            "method": self.pipeline.method if self.pipeline is not None else None,
             "frames": self.frames,
             "dropped": self.dropped,
             "found": self.found,
@@ -321,43 +424,6 @@ class LanesDaemon:
             "cpu_percent": round(100.0 * (time.process_time() - self._cpu0) / wall, 1) if wall >= 1.0 else None,
             "last_error": self.last_error,
         }
-
-    def _publish(self) -> None:
-        if self.health is None:
-            return
-        self.health.update(state="active", **self.summary())
-        line = self.health.maybe_publish()
-        if line is not None:
-            log.info(line)
-
-    def close(self, state: Literal["finalized", "fault"]) -> dict[str, Any]:
-        if self._video is not None:
-            self._video.release()
-            self._video = None
-        summary = self.summary()
-        log.info("lanes stopped", extra=summary)
-        if self.telemetry is not None:
-            self.telemetry.log("/lanes/event", {"event": "stopped", **summary})
-            self.telemetry.log("/lanes/summary", summary)
-        if self.health is not None:
-            self.health.update(state=state, **summary)
-            self.health.maybe_publish(force=True)
-        return summary
-
-
-def _open_outputs(config: LanesDaemonConfig) -> tuple[TelemetryWriter | None, TextIO | None]:
-    out = config.output
-    for path in (out.telemetry, out.jsonl, out.overlay_video, out.health):
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-    telemetry = TelemetryWriter(out.telemetry) if out.telemetry is not None else None
-    try:
-        jsonl = open(out.jsonl, "w", encoding="utf-8") if out.jsonl is not None else None  # noqa: SIM115
-    except OSError:
-        if telemetry is not None:
-            telemetry.close()
-        raise
-    return telemetry, jsonl
 
 
 def _warm_up(pipeline: LanePipeline, capture: cv2.VideoCapture) -> None:
@@ -374,105 +440,12 @@ def _warm_up(pipeline: LanePipeline, capture: cv2.VideoCapture) -> None:
 def run(config: LanesDaemonConfig, pipeline: LanePipeline | None = None) -> int:
     """Run until SIGINT/SIGTERM, the end of a video file or ``source.max_frames``; the exit codes of
     the module docstring. ``pipeline``: use this one instead of building the configured one."""
-    try:
-        telemetry, jsonl = _open_outputs(config)
-    except OSError as exc:
-        log.error(f"cannot write the daemon's outputs: {exc}", extra={"error": str(exc)})
-        return 2
-    health = HealthReporter(config.output.health, period=config.output.health_period_s)
-    health.update(state="configuring")
-    health.maybe_publish(force=True)
-
-    def finish(code: int, error: str | None = None) -> int:
-        if error:
-            health.update(state="fault", last_error=error)
-            health.maybe_publish(force=True)
-        if telemetry is not None:
-            if error:
-                telemetry.log("/lanes/event", {"event": "fault", "error": error})
-            telemetry.close()
-        if jsonl is not None:
-            jsonl.close()
-        return code
-
-    try:
-        pipeline = pipeline or LanePipeline.from_config(config.lanes)
-    except LanesSetupError as exc:
-        log.error(f"cannot set up the lane pipeline: {exc}", extra={"error": str(exc)})
-        return finish(2, str(exc))
-    try:
-        capture, fps = open_capture(config.source)
-    except SourceError as exc:
-        log.error(f"video source unavailable: {exc}", extra={"endpoint": config.source.endpoint, "error": str(exc)})
-        return finish(3, str(exc))
-    src = config.source
-    _warm_up(pipeline, capture)
-    reader: LatestFrameReader | SequentialReader
-    if src.live:
-        reader = LatestFrameReader(capture)
-    elif src.file_pace == "realtime":
-        reader = LatestFrameReader(capture, pace_fps=fps)
-    else:
-        reader = SequentialReader(capture, fps)
-    daemon = LanesDaemon(config, pipeline, fps, telemetry, health, jsonl)
-
-    def _on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("signal received; stopping", extra={"signal": signal.Signals(signum).name})
-        daemon.stop_requested = True
-
-    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    code, state = 0, "finalized"
-    log.info("running", extra={"endpoint": src.endpoint, "live": src.live, "fps": fps,
-                               "method": pipeline.method, "camera": config.lanes.camera})
-    if telemetry is not None:
-        telemetry.log("/lanes/event", {"event": "started", "endpoint": src.endpoint, "fps": fps,
-                                       "method": pipeline.method})
-    try:
-        waited = 0.0
-        while not daemon.stop_requested:
-            if src.max_frames is not None and daemon.frames >= src.max_frames:
-                log.info("frame limit reached", extra={"max_frames": src.max_frames})
-                break
-            frame = reader.next(0.1)
-            if frame is None:
-                if reader.ended:
-                    if src.live:
-                        raise SourceError(f"camera {src.endpoint} stopped delivering frames")
-                    if daemon.frames == 0:
-                        raise SourceError(f"no frame could be read from {src.endpoint}")
-                    log.info("end of the video", extra={"endpoint": src.endpoint})
-                    break
-                waited += 0.1
-                if waited >= src.frame_timeout_s:
-                    raise SourceError(f"no frame from {src.endpoint} for {src.frame_timeout_s:g} s")
-                continue
-            waited = 0.0
-            daemon.step(frame)
-    except SourceError as exc:
-        code, state = 3, "fault"
-        daemon.last_error = str(exc)
-        log.error(f"video source lost: {exc}", extra={"error": str(exc)})
-    except OSError as exc:
-        code, state = 2, "fault"
-        daemon.last_error = f"{type(exc).__name__}: {exc}"
-        log.error(f"cannot write the daemon's outputs: {daemon.last_error}", extra={"error": daemon.last_error})
-    except Exception:
-        code, state = 1, "fault"
-        daemon.last_error = "unexpected exception (see the log)"
-        log.exception("lane processing failed")
-    finally:
-        reader.close()
-        daemon.close(state)  # type: ignore[arg-type]
-        finish(code)
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    return code
+    return LanesDaemon(config, pipeline).run()
 
 
 def main(config_path: str | Path, *, log_format: str = "json", log_level: str = "INFO") -> int:
     """Entry point of ``jetbridge daemon lanes --config FILE``."""
-    return daemon_main(config_path, LanesDaemonConfig, run, "jetbridge.lanes", log_format=log_format,
-                       log_level=log_level)
+    return LanesDaemon.main(config_path, log_format=log_format, log_level=log_level)
 
 
 if __name__ == "__main__":

@@ -10,11 +10,17 @@ control step, and when the read stream fails; after ``safety.max_consecutive_fai
 failed reads the link counts as lost, the daemon stops sending heartbeats (so the firmware
 holds the wheels at zero even if a write gets through) and reopens the port every
 ``opencr.reconnect_period_s`` until the board answers again, then resumes tracking.
+
+Scheduling: ``[realtime]`` (:class:`onboard.runtime.realtime.RealtimeConfig`; default SCHED_FIFO
+priority 50 and locked memory) is applied when ``run`` starts, before any thread of the daemon exists,
+so the control thread and the telemetry writer's thread share it; the status (what was applied, and
+why not the rest) is logged and written to the health file.
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import signal
 import time
@@ -37,6 +43,7 @@ from onboard.runtime.config import bounded
 from onboard.runtime.daemon import daemon_main
 from onboard.runtime.health import HealthReporter
 from onboard.runtime.loop import FixedRateLoop, LoopTick
+from onboard.runtime.realtime import RealtimeConfig, apply_realtime
 from onboard.runtime.telemetry import TelemetryWriter
 
 log = get_logger("jetbridge.mwor")
@@ -119,6 +126,7 @@ class MworConfig:
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
 
 class MworDaemon:
@@ -389,6 +397,10 @@ class MworDaemon:
 def run(config: MworConfig, clock: Clock | None = None) -> int:
     """Run the daemon until SIGINT/SIGTERM (or the mission's end with ``when_done = "exit"``)."""
     clock = clock or WallClock()
+    # Before any thread of ours starts, so every one (the telemetry writer's included) inherits it: a
+    # thread of the default policy holding the GIL while the load preempts it would stall the loop.
+    realtime = apply_realtime(config.realtime)
+    log.info("real-time scheduling", extra={"realtime": realtime.as_dict()})
     try:
         for path in (config.output.telemetry, config.output.health):
             if path is not None:
@@ -414,6 +426,11 @@ def run(config: MworConfig, clock: Clock | None = None) -> int:
         health.update(state="configuring")
         health.maybe_publish(force=True)
         daemon.start()
+        health.update(realtime=realtime.summary())
+        # Start-up's objects (modules, config, driver) to the permanent generation: a collection in the
+        # loop then walks only what the loop made (about 10 µs, not the 10 ms of a full one here).
+        gc.collect()
+        gc.freeze()
         log.info("tracking", extra={"trajectory": config.trajectory.kind, "rate_hz": config.control.rate_hz})
         stats = loop.run()
         log.info("control loop statistics", extra={"loop": stats.summary()})

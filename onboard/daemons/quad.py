@@ -8,20 +8,37 @@ generator at ``flight.rate_hz`` — and lands (AUTO.LAND), then waits for the au
 disarm. The DQN policy will choose commands at the same place the script does.
 
 Every exit path leaves the vehicle landed or in a safe hold: on SIGTERM/SIGINT, a refused
-command or any error in flight it commands AUTO.LAND and waits for the landing (bounded); if
-the link itself is gone, the autopilot's offboard-loss failsafe (COM_OF_LOSS_T,
-COM_OBL_RC_ACT) takes over once the setpoints stop. If the autopilot leaves OFFBOARD during the
-script (its failsafe after a lost setpoint stream, or a pilot), the daemon does not take control
-back: it ends the mission (exit 5), commands AUTO.LAND and waits for the landing. Every MAVLink
-message received goes to a
-tlog (pymavlink's format, opened by standard tools); each command's result goes to the MCAP
-telemetry log and the health file.
+command or any error in flight it commands AUTO.LAND and waits for the landing (bounded).
+
+A lost link, in any phase once armed (arming, takeoff, offboard flight; the landing itself is
+already what it would command): the autopilot's silence longer than ``link.interruption_s``
+ends the mission. The daemon stops its setpoint stream at once (nothing stale is flown when the
+link returns; in OFFBOARD the autopilot's offboard-loss failsafe, COM_OF_LOSS_T and
+COM_OBL_RC_ACT, lands the vehicle), waits for the link to return (up to
+``flight.land_timeout_s``), then commands AUTO.LAND (or a disarm once on the ground), waits for
+landed and disarmed, and exits 5. If the autopilot leaves OFFBOARD during the script (its
+failsafe, or a pilot), the daemon does not take control back: the same landing, exit 5.
+
+Exit codes: 0 mission completed and landed (also after a SIGTERM/SIGINT that ended it early and
+landed); 1 any other error; 2 the outputs cannot be written; 3 no autopilot; 4 a command or
+parameter not accepted before takeoff (refused, or unanswered as on a signed link without the
+key); 5 control lost in flight (lost link or OFFBOARD left), landing commanded when possible and
+landed; 6 the link was lost in flight and did not return within ``flight.land_timeout_s`` (the
+autopilot's failsafe is in charge, the landing is not confirmed); 7 the takeoff did not reach its
+height within ``flight.takeoff_timeout_s`` (the vehicle held or blocked): landed and disarmed.
+
+Every MAVLink message received goes to a tlog (pymavlink's format, opened by standard tools);
+each command's result goes to the MCAP telemetry log and the health file. ``[realtime]``
+(:class:`~onboard.runtime.realtime.RealtimeConfig`) is applied before the link's threads start,
+so the setpoint stream's thread runs under it.
 """
 
 from __future__ import annotations
 
+import gc
 import math
 import signal
+import sys
 import threading
 import time
 from dataclasses import asdict, dataclass, field
@@ -31,16 +48,20 @@ from typing import Any
 
 from core.logging import get_logger
 from drivers.mavlink.client import TYPE_MASK_POSITION_VELOCITY_YAW, MavlinkClient, MavlinkConfig, Setpoint
-from drivers.mavlink.errors import AutopilotNotFoundError, CommandError, MavlinkError, ParameterError
+from drivers.mavlink.errors import AutopilotNotFoundError, CommandError, LinkLostError, MavlinkError, ParameterError
 from drivers.mavlink.px4 import Px4Mode
 from onboard.control.quad_commands import Pose, QuadCommand, QuadCommandConfig, parse_command, plan_command
 from onboard.runtime.config import bounded
 from onboard.runtime.daemon import daemon_main
 from onboard.runtime.health import HealthReporter
+from onboard.runtime.realtime import RealtimeConfig, apply_realtime
 from onboard.runtime.telemetry import TelemetryWriter
 
 log = get_logger("jetbridge.quad")
 MAV_LANDED_STATE_ON_GROUND = 1
+EXIT_OK, EXIT_ERROR, EXIT_OUTPUTS, EXIT_NO_AUTOPILOT, EXIT_NOT_ACCEPTED = 0, 1, 2, 3, 4
+EXIT_CONTROL_LOST, EXIT_LINK_NOT_BACK, EXIT_TAKEOFF_FAILED = 5, 6, 7
+GIL_SWITCH_INTERVAL_S = 0.0005
 
 
 @dataclass(frozen=True)
@@ -54,6 +75,9 @@ class LinkConfig:
     signing_key_file: str | None = None
     autopilot_timeout_s: float = bounded(15.0, gt=0.0, doc="wait for the autopilot's heartbeat (s)")
     position_timeout_s: float = bounded(15.0, gt=0.0, doc="wait for a position estimate (s)")
+    interruption_s: float = bounded(0.5, ge=0.1, le=3.0,
+                                    doc="silence of the autopilot that ends the mission once armed (s)")
+    peer: str | None = None  # "HOST:PORT" the udpin link accepts (unset: the first autopilot heartbeat's source)
 
 
 @dataclass(frozen=True)
@@ -93,6 +117,7 @@ class QuadConfig:
     flight: FlightConfig = field(default_factory=FlightConfig)
     commands: QuadCommandConfig = field(default_factory=QuadCommandConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
 
 @dataclass
@@ -116,6 +141,14 @@ class OffboardLostError(MavlinkError):
     """The autopilot left OFFBOARD during the command script: something else has control."""
 
 
+class LinkInterruptedError(MavlinkError):
+    """The autopilot was silent longer than ``link.interruption_s`` while armed."""
+
+
+class TakeoffFailedError(MavlinkError):
+    """The takeoff did not reach its height in time (the vehicle is held or blocked)."""
+
+
 class QuadMission:
     """Takeoff, the command script, landing; ``abort()`` from any thread ends it safely."""
 
@@ -130,6 +163,7 @@ class QuadMission:
         self.hover_height_errors: list[float] = []
         self._abort = threading.Event()
         self._in_offboard = False
+        self._armed_by_us = False
 
     # -- helpers -----------------------------------------------------------------------------
     def abort(self) -> None:
@@ -138,6 +172,8 @@ class QuadMission:
     def _check(self) -> None:
         if self._abort.is_set():
             raise Aborted("stop requested")
+        if self._armed_by_us and self.client.silence_s() > self.config.link.interruption_s:
+            raise LinkInterruptedError(f"nothing from the autopilot for {self.client.silence_s():.2f} s in flight")
         self.client.require_link()
         if self._in_offboard:
             mode = self.client.mode()
@@ -146,12 +182,11 @@ class QuadMission:
                                         "its failsafe or a pilot has control")
 
     def _pose(self) -> Pose:
-        position = self.client.telemetry("LOCAL_POSITION_NED")
-        attitude = self.client.telemetry("ATTITUDE")
+        position = self.client.position_velocity_ned()
+        attitude = self.client.attitude()
         if position is None or attitude is None:
             raise MavlinkError("no position or attitude from the autopilot")
-        p = position.value
-        return Pose(float(p.x), float(p.y), float(p.z), float(attitude.value.yaw))
+        return Pose(position.north_m, position.east_m, position.down_m, attitude.yaw_rad)
 
     def record_event(self, name: str, **fields: Any) -> None:
         """Log an event and write it to the telemetry log (``/quad/event``)."""
@@ -182,14 +217,15 @@ class QuadMission:
         self.client.set_param("MIS_TAKEOFF_ALT", cfg.commands.height_m)
         self._check()
         self._set_phase("arming")
-        self.client.arm()
+        self._armed_by_us = True  # from the first arm command on, a silent link ends the mission
+        self._command(self.client.arm)
         self._set_phase("taking off")
-        self.client.takeoff()
+        self._command(self.client.takeoff)
         self._wait_for_height()
         pose = self._pose()
         plan_start = Pose(pose.x, pose.y, -cfg.commands.height_m, pose.yaw)
         self._set_phase("switching to offboard")
-        self.client.start_offboard(self._setpoint_at_rest(plan_start))
+        self._command(lambda: self.client.start_offboard(self._setpoint_at_rest(plan_start)))
         self._in_offboard = True
         self._event("offboard", setpoint_hz=cfg.link.setpoint_hz)
         for index, command in enumerate(cfg.flight.commands, 1):
@@ -197,6 +233,15 @@ class QuadMission:
             self._set_phase(f"command {index}/{len(cfg.flight.commands)}: {command.name.lower()}")
             plan_start = self._fly(command, plan_start)
         self.land()
+
+    def _command(self, send: Any) -> None:
+        """A command in flight: unanswered because the link is down counts as an interruption."""
+        try:
+            send()
+        except (CommandError, MavlinkError) as exc:
+            if self.client.silence_s() > self.config.link.interruption_s:
+                raise LinkInterruptedError(f"{exc} (the autopilot silent for {self.client.silence_s():.2f} s)") from exc
+            raise
 
     def _setpoint_at_rest(self, pose: Pose) -> Setpoint:
         return Setpoint(position=(pose.x, pose.y, pose.z), velocity=(0.0, 0.0, 0.0), yaw=pose.yaw,
@@ -211,8 +256,8 @@ class QuadMission:
             if abs(-pose.z - cfg.commands.height_m) <= cfg.flight.takeoff_tolerance_m:
                 return
             if time.monotonic() > deadline:
-                raise MavlinkError(f"takeoff did not reach {cfg.commands.height_m:.2f} m within "
-                                   f"{cfg.flight.takeoff_timeout_s:.0f} s (height {-pose.z:.2f} m)")
+                raise TakeoffFailedError(f"takeoff did not reach {cfg.commands.height_m:.2f} m within "
+                                         f"{cfg.flight.takeoff_timeout_s:.0f} s (height {-pose.z:.2f} m)")
             self._sleep(0.05)
 
     def _fly(self, command: QuadCommand, start: Pose) -> Pose:
@@ -250,16 +295,50 @@ class QuadMission:
         """AUTO.LAND, then wait (bounded) for landed and disarmed; the stream stops once landing."""
         self._in_offboard = False
         self._set_phase("landing")
-        self.client.land()
+        self._command(self.client.land)
         self.client.stop_setpoint_stream()
+        self._wait_landed()
+
+    def _wait_landed(self) -> None:
+        """Until the autopilot reports landed and disarmed (bounded by ``flight.land_timeout_s``;
+        a silent link meanwhile does not end the wait: the landing goes on without us)."""
         deadline = time.monotonic() + self.config.flight.land_timeout_s
-        while self.client.landed_state() != MAV_LANDED_STATE_ON_GROUND or self.client.armed():
+        while self.client.landed_state() != MAV_LANDED_STATE_ON_GROUND or self.client.armed() \
+                or not self.client.link_alive():
             if time.monotonic() > deadline:
-                raise MavlinkError(f"not landed and disarmed within {self.config.flight.land_timeout_s:.0f} s")
-            self.client.require_link()
+                raise LinkLostError(f"not landed and disarmed within {self.config.flight.land_timeout_s:.0f} s"
+                                    + ("" if self.client.link_alive() else " (the link is lost)"))
             time.sleep(0.05)
         self._set_phase("landed")
         self._event("landed")
+
+    def land_after_loss(self, reason: str) -> int:
+        """Control was lost in flight (``reason``): stop the stream, wait for the link, command the
+        landing (a disarm once on the ground) and wait for landed and disarmed; the exit code."""
+        client = self.client
+        self._in_offboard = False
+        client.stop_setpoint_stream()
+        self._set_phase("control lost: waiting for the link")
+        self._event("control lost", reason=reason)
+        deadline = time.monotonic() + self.config.flight.land_timeout_s
+        while client.silence_s() > 0.2 or client.heartbeat_age() > 1.5:
+            if time.monotonic() > deadline:
+                self._event("link not back", waited_s=self.config.flight.land_timeout_s)
+                return EXIT_LINK_NOT_BACK
+            time.sleep(0.05)
+        self._set_phase("control lost: landing")
+        try:
+            landed = client.landed_state() == MAV_LANDED_STATE_ON_GROUND
+            if landed and client.armed():
+                client.disarm()
+            elif not landed:
+                client.land()
+            self._event("landing commanded after the loss", on_ground=landed)
+            self._wait_landed()
+        except MavlinkError as exc:
+            log.error("landing after the loss not confirmed", extra={"error": str(exc)})
+            return EXIT_LINK_NOT_BACK
+        return EXIT_CONTROL_LOST
 
     def make_safe(self) -> str:
         """Best effort on an abnormal exit: land if airborne; returns what was done."""
@@ -298,14 +377,13 @@ class QuadMission:
             "setpoint_jitter_p99_ms": stats.get("jitter_p99_ms"),
             "command_round_trip_max_ms": 1e3 * max(trips) if trips else None,
             "command_retries": self.client.stats.command_retries,
+            "datagrams_refused": self.client.datagrams_refused(),
             "phase": self.phase,
         }
 
 
 def run(config: QuadConfig) -> int:
-    """Run the mission; 0 when it completed and landed, 3 no autopilot, 4 a command or parameter not
-    accepted (refused, or unanswered as on a signed link without the key), 5 the autopilot left
-    OFFBOARD during the script (then landed), 1 anything else."""
+    """Run the mission; the exit code (the module docstring lists them)."""
     try:
         for path in (config.output.tlog, config.output.telemetry, config.output.health):
             if path is not None:
@@ -315,10 +393,16 @@ def run(config: QuadConfig) -> int:
         log.error("cannot write the daemon's outputs", extra={"error": str(exc)})
         return 2
     health = HealthReporter(config.output.health, period=config.output.health_period_s)
+    realtime = apply_realtime(config.realtime)  # before the link's threads: they inherit it
+    # The setpoint stream's thread waits for the interpreter lock when it wakes; a thread parsing a
+    # burst of telemetry holds it up to the switch interval (5 ms by default), a period error the
+    # autopilot sees. 0.5 ms keeps that wait below the stream's 2 ms budget at 100 Hz.
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    health.update(realtime=realtime.as_dict())
     client = MavlinkClient(MavlinkConfig(
         connection=config.link.connection, setpoint_hz=config.link.setpoint_hz,
         command_timeout_s=config.link.command_timeout_s, command_retries=config.link.command_retries,
-        signing_key_file=config.link.signing_key_file,
+        signing_key_file=config.link.signing_key_file, peer=config.link.peer,
         tlog_path=str(config.output.tlog) if config.output.tlog else None))
     mission = QuadMission(config, client, telemetry, health)
 
@@ -330,6 +414,9 @@ def run(config: QuadConfig) -> int:
     code = 0
     try:
         client.open()
+        # Everything allocated so far lives for the whole flight: out of the collector's reach, a
+        # full collection (which holds the interpreter lock) stays short.
+        gc.freeze()
         mission.run()
     except Aborted:
         log.warning("mission stopped before its end", extra={"phase": mission.phase})
@@ -337,19 +424,23 @@ def run(config: QuadConfig) -> int:
     except AutopilotNotFoundError as exc:
         log.error("flight controller unavailable", extra={"error": str(exc)})
         code = 3
-    except OffboardLostError as exc:
-        log.error("offboard control lost; not taking it back", extra={"error": str(exc), "phase": mission.phase})
-        mission.record_event("offboard lost", error=str(exc))
-        code = 5
+    except (OffboardLostError, LinkInterruptedError) as exc:
+        log.error("control lost in flight; landing once the link allows", extra={"error": str(exc),
+                                                                              "phase": mission.phase})
+        code = mission.land_after_loss(str(exc))
+    except TakeoffFailedError as exc:
+        log.error("takeoff failed", extra={"error": str(exc), "phase": mission.phase})
+        code = EXIT_TAKEOFF_FAILED
     except (CommandError, ParameterError) as exc:
         log.error("the autopilot did not accept a command or parameter",
                   extra={"error": str(exc), "phase": mission.phase})
-        code = 4
+        code = EXIT_NOT_ACCEPTED
     except Exception as exc:
         log.exception("mission failed", extra={"error": str(exc), "phase": mission.phase})
         code = 1
     finally:
-        if client.is_open and mission.phase not in ("landed", "starting", "waiting for the autopilot"):
+        if client.is_open and mission.phase not in ("landed", "starting", "waiting for the autopilot") \
+                and not mission.phase.startswith("control lost"):
             outcome = mission.make_safe()
             log.info("vehicle made safe", extra={"outcome": outcome})
         summary = mission.summary()

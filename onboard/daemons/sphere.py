@@ -19,15 +19,25 @@ control tick (100 Hz, absolute deadlines) it
    Δv_x) when ``control.balance`` is on, combines them and converts with eq. 2
    (``onboard.control.sphere_fuzzy``);
 5. sends the wheel speeds as motor speeds (× ``drive.gear_ratio``, × ``drive.motor_direction``)
-   to the client, whose stream thread feeds Set_Input_Vel (and with it the controllers'
-   watchdogs) every 10 ms.
+   as Set_Input_Vel at once, from the tick (``send_velocities``): the frames leave on the loop's
+   absolute deadlines; the client's stream thread feeds them (and with them the controllers'
+   watchdogs) only when a tick is more than half a period late, or while the loop holds after a
+   fault.
 
 Safety: both axes go to IDLE on SIGTERM/SIGINT, on any error in the control step, when the IMU
-goes silent (older than ``imu.timeout_s``), and when an axis is lost (no heartbeat), drops out of
+goes silent (a reading older than ``imu.max_age_s``) or freezes (identical readings for
+``imu.frozen_after_s``), and when an axis is lost (no heartbeat), drops out of
 closed loop (watchdog, fault) or the bus fails (``CanMotorClient.health``). After a fault the
 daemon exits with code 3 (``safety.on_fault = "exit"``, for systemd to restart it) or stays up
 with the axes idle (``"hold"``). Exit codes: 0 stopped by a signal or done, 1 an unexpected
 exception, 2 configuration or outputs, 3 bus, axes or IMU absent or lost.
+
+Scheduling: ``[realtime]`` (:class:`onboard.runtime.realtime.RealtimeConfig`; default SCHED_FIFO
+priority 50 and locked memory, falling back to SCHED_OTHER with the reason logged and in the health
+file), applied before the CAN client's threads start, so the control loop, the Set_Input_Vel stream
+and the receiver all run under it; after the bring-up the objects built so far are frozen out of
+the garbage collector's full collections (``gc.freeze``). The ``slcan`` link is read in whole reads
+(:mod:`drivers.canmotor.slcan_reader`), not one byte per call.
 
 Telemetry (MCAP): ``/sphere/state`` and ``/sphere/cmd`` every tick, ``/sphere/bus`` every second
 (frame counters), ``/sphere/event``, and at the end ``/sphere/loop`` (loop timing) and
@@ -38,8 +48,10 @@ Units: m, s, rad (degrees only where a name says ``_deg``), rev and rev/s at the
 from __future__ import annotations
 
 import contextlib
+import gc
 import math
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +66,7 @@ from drivers.canmotor import imu as imu_codec
 from drivers.canmotor.client import (
     BringUpError,
     BusOpenError,
+    BusSendError,
     CanMotorClient,
     NodeNotFoundError,
     open_bus,
@@ -77,6 +90,7 @@ from onboard.runtime.config import bounded
 from onboard.runtime.daemon import daemon_main, module_cli
 from onboard.runtime.health import HealthReporter
 from onboard.runtime.loop import FixedRateLoop, LoopStats, LoopTick
+from onboard.runtime.realtime import RealtimeConfig, apply_realtime
 from onboard.runtime.telemetry import TelemetryWriter
 
 log = get_logger("jetbridge.sphere")
@@ -166,17 +180,37 @@ class DriveConfig:
 
 @dataclass(frozen=True)
 class ImuConfig:
-    """The IMU node: its id block (``base_id``, a multiple of 0x20; 0x700 = 1792 by default), how old
-    a reading may be before the IMU counts as lost (s), how long to wait for it at start (s), and
-    the offset (deg) added to its yaw to give the heading in the field frame."""
+    """The IMU node: its id block (``base_id``, a multiple of 0x20; 0x700 = 1792 by default), its
+    send rate (Hz), how long to wait for it at start (s), and the offset (deg) added to its yaw to
+    give the heading in the field frame.
+
+    Lost: a reading older than ``max_age_s`` = ``missed_periods`` / ``rate_hz`` + ``transport_allowance_s``
+    (default 8 × 10 ms + 70 ms = 0.15 s: eight frames in a row missing, plus what the bus, the
+    USB adapter and the scheduler of a loaded computer may add to a frame's way; ``timeout_s``
+    overrides the sum). Frozen: the orientation and the rates both bit-identical for
+    ``frozen_after_s`` (0.3 s, 30 readings at 100 Hz; None: not checked). A live gyroscope's noise
+    (σ ≥ 1 LSB = 0.001 rad/s for a MEMS gyro at 100 Hz) makes three identical rates in a row
+    unlikely (< 0.3³ per reading) and 30 impossible in practice; a frozen sensor repeats them
+    exactly."""
 
     base_id: int = bounded(imu_codec.IMU_BASE_ID, ge=0, le=0x7E0, doc="first id of the IMU's block")
-    timeout_s: float = bounded(0.1, gt=0.0, le=1.0, doc="IMU lost when its reading is older (s)")
+    rate_hz: float = bounded(100.0, gt=0.0, le=1000.0, doc="the IMU's send rate (Hz)")
+    missed_periods: float = bounded(8.0, ge=1.0, le=100.0, doc="IMU periods without a reading before it is lost")
+    transport_allowance_s: float = bounded(0.07, ge=0.0, le=1.0, doc="delay allowed on a reading's way (s)")
+    timeout_s: float | None = bounded(None, gt=0.0, le=1.0, doc="override: IMU lost when its reading is older (s)")
+    frozen_after_s: float | None = bounded(0.3, gt=0.0, le=10.0, doc="IMU frozen: readings identical this long (s)")
     startup_timeout_s: float = bounded(5.0, gt=0.0, le=120.0, doc="wait for the IMU at start (s)")
     yaw_offset_deg: float = bounded(0.0, ge=-180.0, le=180.0, doc="heading = IMU yaw + this (deg)")
 
     def __post_init__(self) -> None:
         imu_codec.check_base_id(self.base_id)
+
+    @property
+    def max_age_s(self) -> float:
+        """The oldest reading still in use (s): ``timeout_s``, or missed periods + transport allowance."""
+        if self.timeout_s is not None:
+            return self.timeout_s
+        return self.missed_periods / self.rate_hz + self.transport_allowance_s
 
 
 @dataclass(frozen=True)
@@ -252,6 +286,7 @@ class SphereConfig:
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
     def __post_init__(self) -> None:
         top = self.geometry.max_wheel_speed / _TWO_PI * self.drive.gear_ratio
@@ -267,7 +302,7 @@ class SphereConfig:
 
 # -------------------------------------------------------------------------------------- daemon
 class ImuLostError(CanMotorError):
-    """No usable IMU reading (at start, or for longer than ``imu.timeout_s``)."""
+    """No usable IMU reading (at start, or older than ``imu.max_age_s``, or frozen)."""
 
 
 def required_imu_messages(config: SphereConfig) -> tuple[str, ...]:
@@ -340,7 +375,7 @@ class SphereDaemon:
         while True:
             self.client.service()
             snap = self.imu.snapshot()
-            if snap.fresh(self.required, cfg.timeout_s):
+            if snap.fresh(self.required, cfg.max_age_s):
                 return snap
             if self.stop_requested:
                 raise ImuLostError("stop requested while waiting for the IMU")
@@ -415,9 +450,15 @@ class SphereDaemon:
         if not health.safe:
             raise CanMotorError("; ".join(health.problems))
         snap = self.imu.snapshot(now)
-        if not snap.fresh(self.required, cfg.imu.timeout_s):
+        if not snap.fresh(self.required, cfg.imu.max_age_s):
             ages = ", ".join(f"{n} {snap.age_s(n):.3f} s" for n in self.required)
-            raise ImuLostError(f"IMU silent: last readings {ages} old (limit {cfg.imu.timeout_s:g} s)")
+            raise ImuLostError(f"IMU silent: last readings {ages} old (limit {cfg.imu.max_age_s:g} s)")
+        frozen_after = cfg.imu.frozen_after_s
+        if frozen_after is not None:
+            frozen = min(snap.unchanged_s(imu_codec.ORIENTATION), snap.unchanged_s(imu_codec.RATES))
+            if frozen >= frozen_after:
+                raise ImuLostError(f"IMU frozen: orientation and rates identical for {frozen:.3f} s "
+                                   f"(limit {frozen_after:g} s)")
         assert snap.orientation is not None and self._t_start is not None
         yaw = _wrap(snap.orientation.yaw + math.radians(cfg.imu.yaw_offset_deg))
         enc = [health.axes[n].encoder for n in cfg.can.nodes]
@@ -453,6 +494,10 @@ class SphereDaemon:
         motors = [float(w) * cfg.drive.gear_ratio * d for w, d in zip(wheels, cfg.drive.motor_direction, strict=True)]
         for node, value in zip(cfg.can.nodes, motors, strict=True):
             self.client.set_velocity(node, value)
+        # The tick sends the new setpoints at once (the loop's absolute deadlines give the stream
+        # its timing); the client's stream thread steps in only when a tick is half a period late.
+        with contextlib.suppress(BusSendError):  # a failed send: the stream retries, health judges the link
+            self.client.send_velocities(now, hold_off_s=0.5 / cfg.control.rate_hz)
         self.last_command = command
         if moving:
             self._cross_sq += self._cross**2
@@ -605,7 +650,13 @@ def run(config: SphereConfig, clock: Clock | None = None) -> int:
         log.error("cannot write the daemon's outputs", extra={"error": str(exc)})
         return 2
     health = HealthReporter(config.output.health, period=config.output.health_period_s, clock=clock)
-    health.update(state="configuring")
+    # Before any thread starts: the client's stream and receive threads inherit the policy. The
+    # stream thread must get the interpreter within 1 ms of its deadline even while the control
+    # step runs (the default switch interval, 5 ms, would delay a Set_Input_Vel by up to that).
+    sys.setswitchinterval(0.001)
+    status = apply_realtime(config.realtime)
+    log.info("real-time scheduling", extra={"realtime": status.as_dict()})
+    health.update(state="configuring", realtime=status.summary())
     health.maybe_publish(force=True)
     try:
         client, receiver = open_client(config, clock)
@@ -629,6 +680,10 @@ def run(config: SphereConfig, clock: Clock | None = None) -> int:
     code = 0
     try:
         daemon.start()
+        # Everything built so far (codecs, DBC databases, configuration) stays: out of the
+        # collector's sight, a full collection no longer walks it and stalls a tick by tens of ms.
+        gc.collect()
+        gc.freeze()
         if not daemon.stop_requested:
             log.info("running", extra={"trajectory": config.trajectory.kind, "rate_hz": config.control.rate_hz,
                                        "motion": config.control.motion, "balance": config.control.balance})
@@ -667,6 +722,4 @@ def main(config_path: str | Path, *, log_format: str = "json", log_level: str = 
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(module_cli("onboard.daemons.sphere", __doc__.splitlines()[0], main))

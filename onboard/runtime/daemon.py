@@ -4,13 +4,25 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
 
 from core.logging import setup_logging
-from onboard.runtime.config import ConfigError, load_config
+from onboard.runtime.config import ConfigError, bounded, load_config
 
 ConfigT = TypeVar("ConfigT")
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """A daemon's outputs (TOML table ``[output]``): the telemetry log (MCAP) and the health file
+    (JSON), unset = not written, and the period of the health file and of the health log line (s).
+    A daemon with more outputs extends it (a dataclass deriving from this one)."""
+
+    telemetry: Path | None = None
+    health: Path | None = None
+    health_period_s: float = bounded(1.0, gt=0.0, doc="health file and health log line period (s)")
 
 
 def daemon_main(config_path: str | Path, config_type: type[ConfigT], run: Callable[[ConfigT], int],

@@ -92,6 +92,11 @@ class HealthReporter:
         parts += [f"{k}={_short(v)}" for k, v in self.fields.items()]
         return " ".join(parts)
 
+    def due(self) -> bool:
+        """True when the next ``maybe_publish`` would write (period elapsed or state changed)."""
+        return (self._state_changed or self._last_publish is None
+                or self.clock.now() - self._last_publish >= self.period)
+
     def maybe_publish(self, *, force: bool = False) -> str | None:
         """Write the health file if ``period`` s have passed since the last write, the state
         changed, or ``force``; return the summary line when written, else None."""

@@ -244,13 +244,16 @@ _EV_REBOOT_DONE, _EV_WATCHDOG, _EV_CYCLIC = 0, 1, 2
 @dataclass(frozen=True, slots=True)
 class CommandRecord:
     """A well-formed command at ``time`` (s): message name, its signals, whether the controller
-    carried it out (``accepted``) and a short ``note`` (why refused, or what it did)."""
+    carried it out (``accepted``), a short ``note`` (why refused, or what it did) and ``bus_time``:
+    the frame's timestamp on the bus (s, the sender's clock: UNIX s on a python-can bus), when it
+    had one."""
 
     time: float
     name: str
     signals: Mapping[str, float | int]
     accepted: bool
     note: str = ""
+    bus_time: float | None = None
 
 
 @dataclass
@@ -404,7 +407,7 @@ class SimulatedMotorController:
             if protocol.is_requestable(frame.name):
                 self._reject("unexpected", f"{frame.name} data frame for node {self.node_id}: a controller's message")
                 return out
-            self._command(frame, now)
+            self._command(frame, now, float(msg.timestamp) if msg.timestamp else None)
             return out
 
     def update(self, now: float) -> list[can.Message]:
@@ -594,7 +597,7 @@ class SimulatedMotorController:
         self.last_rejection = detail
         _log.debug("node %d: ignored frame (%s): %s", self.node_id, reason, detail)
 
-    def _command(self, frame: DecodedFrame, now: float) -> None:
+    def _command(self, frame: DecodedFrame, now: float, bus_time: float | None = None) -> None:
         signals = frame.signals
         floats = [v for v in signals.values() if isinstance(v, float)]
         if not all(math.isfinite(v) for v in floats):
@@ -610,7 +613,8 @@ class SimulatedMotorController:
             self.commands_accepted += 1
         else:
             self.commands_refused += 1
-        self.command_log.append(CommandRecord(now, frame.name, MappingProxyType(dict(signals)), accepted, note))
+        self.command_log.append(CommandRecord(now, frame.name, MappingProxyType(dict(signals)), accepted, note,
+                                              bus_time))
 
     def _on_estop(self, signals: Mapping[str, float | int], now: float) -> tuple[bool, str]:
         self._fault(AxisError.ESTOP_REQUESTED, now)

@@ -13,6 +13,8 @@ Protocol rules (the device's answers; broadcast ID 0xFE gets an answer only to P
   (they keep reading 0). A WRITE may cover only part of a multi-byte RW item (as on a
   DYNAMIXEL): those bytes land in memory at once and the firmware uses the item, as memory
   then holds it, at its next tick; ranges are checked on the value memory would then hold.
+* Every well-formed READ request is kept in ``read_log`` (time, address, length) and every accepted
+  WRITE in ``command_log``: the device's record of when the host's packets arrived.
 * CRC mismatch → 0x03 (only when the packet's ID field is ours); any other instruction → 0x02;
   status packets (0x55) received are ignored; packets for other IDs are ignored silently.
 
@@ -81,6 +83,15 @@ class CommandRecord:
 
 
 @dataclass(frozen=True, slots=True)
+class ReadRecord:
+    """A READ request received at ``time`` (s): start ``address`` and ``length`` (bytes)."""
+
+    time: float
+    address: int
+    length: int
+
+
+@dataclass(frozen=True, slots=True)
 class GoalRecord:
     """Wheel goals (rad/s, WHEELS order) applied at tick ``time`` (s), and why:
     ``command``, ``saturated`` (scaled to max_wheel_speed), ``heartbeat_stale`` or ``torque_off``."""
@@ -136,6 +147,7 @@ class SimulatedOpenCR:
         self._parser = p2.PacketParser(timeout=parser_timeout)
         self.command_log: deque[CommandRecord] = deque(maxlen=history)
         self.goal_log: deque[GoalRecord] = deque(maxlen=history)
+        self.read_log: deque[ReadRecord] = deque(maxlen=history)
         self.packets_ok = 0
         self.crc_errors = 0
         self.instruction_errors = 0
@@ -223,6 +235,9 @@ class SimulatedOpenCR:
         if ev.instruction == p2.INST_READ:
             if broadcast:
                 return b""
+            if len(ev.params) == 4:
+                address, length = ev.params[0] | (ev.params[1] << 8), ev.params[2] | (ev.params[3] << 8)
+                self.read_log.append(ReadRecord(now, address, length))
             return self._read(ev.params)
         if ev.instruction == p2.INST_WRITE:
             error = self._write(ev.params, now)

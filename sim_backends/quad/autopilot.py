@@ -67,11 +67,15 @@ passed, unless :attr:`SimulatedAutopilot.position_fault` is set.
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import os
+import socket
 import struct
+import sys
 import threading
+import time
 from collections import Counter, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -205,6 +209,11 @@ _MASK_YAW = 1024
 _MASK_YAW_RATE = 2048
 _EARTH_RADIUS_M = 6_371_000.0
 _EPS = 1e-9
+
+
+#: SO_TIMESTAMPNS of Linux (x86-64, aarch64), which Python's socket module does not name: the
+#: kernel's receive time of each datagram as a struct timespec (CLOCK_REALTIME).
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 
 
 def _as_int(value: float) -> int | None:
@@ -345,13 +354,26 @@ class FailsafeRecord:
 @dataclass(frozen=True, slots=True)
 class SetpointRecord:
     """A SET_POSITION_TARGET_LOCAL_NED received at ``time`` (s) carrying the sender's
-    ``time_boot_ms``; ``outcome``: "applied" (armed in OFFBOARD: the vehicle flies it), "accepted"
+    ``time_boot_ms`` (``arrival_wall``: the kernel's receive time of its datagram, ``time.time()`` s,
+on a UDP link); ``outcome``: "applied" (armed in OFFBOARD: the vehicle flies it), "accepted"
     (valid, but not flying offboard), "refused" (invalid) or "dropped" (the link was made
-    unresponsive by a fault)."""
+    unresponsive by a fault). ``target``: the message's x, y, z (m), vx, vy, vz (m/s), yaw (rad)
+    and type_mask as received (empty when dropped); ``signed``: whether it carried a signature."""
 
     time: float
     time_boot_ms: int
     outcome: str
+    target: tuple[float, ...] = ()
+    signed: bool = False
+    arrival_wall: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class RefusedRecord:
+    """A message refused at ``time`` (s) because it was unsigned (or badly signed) on a signed link."""
+
+    time: float
+    kind: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -421,6 +443,11 @@ class SimulatedAutopilot:
                 link_id=cfg.signing_link_id,
             )
 
+        #: Kernel receive time (``time.time()`` s, SO_TIMESTAMPNS) of the last datagram read on a UDP
+        #: link (None on other links): when a message really arrived, not when the loop polled.
+        self.last_arrival_wall: float | None = None
+        self._timestamp_arrivals()
+
         #: False: the link is dead both ways (received messages are discarded, nothing is
         #: sent); the vehicle keeps flying and its failsafes act (fault injection).
         self.responsive = True
@@ -462,6 +489,7 @@ class SimulatedAutopilot:
         self.param_log: deque[ParamSetRecord] = deque(maxlen=cfg.history)
         self.statustext_log: deque[StatusTextRecord] = deque(maxlen=cfg.history)
         self.setpoint_log: deque[SetpointRecord] = deque(maxlen=cfg.history)
+        self.refused_log: deque[RefusedRecord] = deque(maxlen=cfg.history)
         #: Last HEARTBEAT time (s) of each peer (system, component).
         self.peer_heartbeats: dict[tuple[int, int], float] = {}
 
@@ -666,6 +694,37 @@ class SimulatedAutopilot:
                 deadline = now + period
             self.clock.sleep_until(deadline)
 
+    def _timestamp_arrivals(self) -> None:
+        """On a pymavlink UDP link: read datagrams with their kernel receive time (SO_TIMESTAMPNS)."""
+        conn = self.connection
+        port = getattr(conn, "port", None)
+        if not isinstance(port, socket.socket) or port.type != socket.SOCK_DGRAM \
+                or not sys.platform.startswith("linux"):
+            return
+        try:
+            port.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        except OSError:
+            return
+        space = socket.CMSG_SPACE(16)
+
+        def recv(_n: int | None = None) -> bytes | str:
+            try:
+                data, ancillary, _flags, source = port.recvmsg(65535, space)
+            except OSError as exc:
+                if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                    return ""
+                raise
+            for level, kind, payload in ancillary:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= 16:
+                    sec, nsec = struct.unpack("qq", payload[:16])
+                    self.last_arrival_wall = sec + nsec * 1e-9
+            if getattr(conn, "udp_server", False):
+                conn.clients.add(source)
+                conn.clients_last_alive[source] = time.time()
+            return data
+
+        conn.recv = recv
+
     def close(self) -> None:
         """Close the link if this object opened it."""
         if self._own_connection:
@@ -699,6 +758,7 @@ class SimulatedAutopilot:
             return True
         self.refused_unsigned += 1
         self.refused_by_type[_msg_name(msg_id)] += 1
+        self.refused_log.append(RefusedRecord(self._now, _msg_name(msg_id)))
         return False
 
     def _dispatch(self, msg: Any, now: float) -> int:
@@ -709,7 +769,8 @@ class SimulatedAutopilot:
             if not self.responsive:
                 self.dropped_unresponsive += 1
                 if kind == "SET_POSITION_TARGET_LOCAL_NED":
-                    self.setpoint_log.append(SetpointRecord(now, int(msg.time_boot_ms), "dropped"))
+                    self.setpoint_log.append(SetpointRecord(now, int(msg.time_boot_ms), "dropped",
+                                                            arrival_wall=self.last_arrival_wall))
                 return 0
             if kind == "BAD_DATA":
                 self.bad_data += 1
@@ -724,6 +785,7 @@ class SimulatedAutopilot:
             ):
                 self.refused_unsigned += 1
                 self.refused_by_type[kind] += 1
+                self.refused_log.append(RefusedRecord(now, kind))
                 return 0
             handler = self._handlers.get(kind)
             if handler is None:
@@ -925,12 +987,17 @@ class SimulatedAutopilot:
         if not self._for_us(msg.target_system, msg.target_component):
             return
         sp = self._decode_setpoint(msg)
+        target = (float(msg.x), float(msg.y), float(msg.z), float(msg.vx), float(msg.vy), float(msg.vz),
+                  float(msg.yaw), float(msg.type_mask))
+        signed = bool(msg.get_signed())
         if sp is None:
             self.setpoints_refused += 1
-            self.setpoint_log.append(SetpointRecord(now, int(msg.time_boot_ms), "refused"))
+            self.setpoint_log.append(SetpointRecord(now, int(msg.time_boot_ms), "refused", target, signed,
+                                                    self.last_arrival_wall))
             return
         applied = self._armed and self._mode == MODE_OFFBOARD
-        self.setpoint_log.append(SetpointRecord(now, int(msg.time_boot_ms), "applied" if applied else "accepted"))
+        self.setpoint_log.append(SetpointRecord(now, int(msg.time_boot_ms), "applied" if applied else "accepted",
+                                                target, signed, self.last_arrival_wall))
         self.setpoints_accepted += 1
         self._offboard_sp = sp
         self._offboard_sp_raw = (

@@ -1,8 +1,8 @@
 """Device faults of the simulated flight controller, scripted by a fault plan (``--fault-plan``).
 
-The scenario's t = 0 is the moment the autopilot first enters OFFBOARD (the companion's
-mission takes control); the simulator takes it from its own mode log, so it needs no message
-from the harness, and no fault acts before it. Window times are seconds from there.
+The scenario's t = 0 is the moment the simulator is told the scenario starts (:meth:`QuadDeviceFaults.start_at`:
+SIGUSR1 from the HIL harness once the companion's daemon is up, before it arms); no fault acts
+before it. Window times are seconds from there; the simulator records the moment (``/sim/scenario``).
 
 Kinds (parameters in brackets, defaults after ``=``):
 
@@ -15,6 +15,9 @@ Kinds (parameters in brackets, defaults after ``=``):
   window starts]: the reported value freezes.
 - ``sensor_noisy`` [``sensor`` as above; ``sigma_m`` = 0.05]: zero-mean Gaussian noise of
   ``sigma_m`` (m; m/s on velocities) is added to every reported value.
+- ``body_stuck``: the vehicle on a tether of zero length where it is when the window starts
+  (``hold_in_place`` of the vehicle): it arms, spins up and its flight controller commands, but
+  its body cannot leave the spot; released when the window ends.
 
 The sensor faults change what the companion receives, not the state the simulated autopilot
 flies on (its estimate stays the ground truth): they test the companion's use of telemetry.
@@ -31,12 +34,13 @@ from typing import Any
 
 from faults.plans import FaultPlan, FaultWindow
 
-SUPPORTED_DEVICE_FAULTS = frozenset({"device_silent", "sensor_stuck", "sensor_noisy"})
+SUPPORTED_DEVICE_FAULTS = frozenset({"device_silent", "sensor_stuck", "sensor_noisy", "body_stuck"})
 SENSOR_RANGE = 0
 SENSOR_LOCAL_POSITION = 1
 _SENSOR_TOPICS = {SENSOR_RANGE: "DISTANCE_SENSOR", SENSOR_LOCAL_POSITION: "LOCAL_POSITION_NED"}
-_PARAMS = {"device_silent": set(), "sensor_stuck": {"sensor", "value_m"}, "sensor_noisy": {"sensor", "sigma_m"}}
-_OFFBOARD_MAIN = 6
+_PARAMS = {"device_silent": set(), "sensor_stuck": {"sensor", "value_m"}, "sensor_noisy": {"sensor", "sigma_m"},
+           "body_stuck": set()}
+_SIMULATOR_FAULTS = frozenset({"device_silent", "body_stuck"})
 
 
 @dataclass
@@ -72,7 +76,7 @@ class QuadDeviceFaults:
             unknown = set(window.params) - _PARAMS[window.kind]
             if unknown:
                 raise ValueError(f"fault {window.kind}: unknown parameter(s) {', '.join(sorted(unknown))}")
-            if window.kind != "device_silent" and int(window.param("sensor", 0)) not in _SENSOR_TOPICS:
+            if window.kind not in _SIMULATOR_FAULTS and int(window.param("sensor", 0)) not in _SENSOR_TOPICS:
                 raise ValueError(f"fault {window.kind}: sensor must be 0 (range finder) or 1 (local position)")
             if window.param("sigma_m", 0.05) < 0:
                 raise ValueError(f"fault {window.kind}: sigma_m must be >= 0")
@@ -85,17 +89,20 @@ class QuadDeviceFaults:
         self._stuck: dict[int, Any] = {}
         self._baseline_dropped = 0
         self._baseline_suppressed = 0
+        self._holding = False
 
     @property
     def scenario_start_wall(self) -> float | None:
         return None if self.scenario_start is None else self.scenario_start + self.wall_offset
 
+    def start_at(self, monotonic_s: float) -> None:
+        """The scenario's t = 0 (``time.monotonic()`` s); only the first call counts."""
+        if self.scenario_start is None:
+            self.scenario_start = monotonic_s
+
     def __call__(self, now: float, autopilot: Any) -> None:
         if self.scenario_start is None:
-            entered = next((r.time for r in autopilot.mode_log if r.mode.main == _OFFBOARD_MAIN), None)
-            if entered is None:
-                return
-            self.scenario_start = entered
+            return
         t = now - self.scenario_start
         active = {i for i, w in enumerate(self.plan.windows) if w.active(t)}
         if active == self._active:
@@ -117,9 +124,14 @@ class QuadDeviceFaults:
     def _apply(self, autopilot: Any) -> None:
         windows = [(i, self.plan.windows[i]) for i in sorted(self._active)]
         autopilot.responsive = not any(w.kind == "device_silent" for _, w in windows)
+        stuck = any(w.kind == "body_stuck" for _, w in windows)
+        holder = getattr(autopilot.plant, "hold_in_place", None)
+        if holder is not None and stuck != self._holding:
+            holder(autopilot.plant.state().position if stuck else None)
+            self._holding = stuck
         faults: dict[str, Callable[[Any], Any]] = {}
         for i, window in windows:
-            if window.kind == "device_silent":
+            if window.kind in _SIMULATOR_FAULTS:
                 continue
             topic = _SENSOR_TOPICS[int(window.param("sensor", 0))]
             faults[topic] = self._transform(i, window)

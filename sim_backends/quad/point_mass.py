@@ -205,6 +205,12 @@ class PointMassVehicle:
         self._climb_speed = cfg.max_speed_up
         self._descent_speed = cfg.max_speed_down
         self._resting = self._on_floor()
+        self._tether: np.ndarray | None = None
+
+    def hold_in_place(self, anchor: Vec3 | None) -> None:
+        """A tether of zero length at ``anchor`` (m, NED; None: released): the vehicle keeps arming,
+        spinning up and commanding, but its body stays where it is (the ``body_stuck`` fault)."""
+        self._tether = None if anchor is None else np.array(_vec3(anchor, "anchor"), dtype=np.float64)
 
     # ------------------------------------------------------------------ commands
     @property
@@ -282,6 +288,9 @@ class PointMassVehicle:
         while remaining > 1e-12:
             h = min(self.config.substep, remaining)
             self._substep(h)
+            if self._tether is not None:
+                self._p[:] = self._tether
+                self._v[:] = 0.0
             remaining -= h
         self._time += dt
 

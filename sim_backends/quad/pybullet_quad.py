@@ -231,6 +231,7 @@ class PybulletQuadrotor:
         """Put the vehicle level and at rest at ``position`` (m, NED; default: the world's start or
         the configured one) with heading ``yaw`` (rad), disarmed, collisions cleared."""
         cfg = self.config
+        self._tether: tuple[float, float, float] | None = None
         if position is None:
             position = self.world.start if self.world is not None else cfg.initial_position
         if yaw is None:
@@ -327,6 +328,20 @@ class PybulletQuadrotor:
         n = math.floor(self._target_time / self._h + 1e-6) - self._steps
         for _ in range(max(n, 0)):
             self._physics_step()
+            if self._tether is not None:
+                _pos, orn = p.getBasePositionAndOrientation(self._body, physicsClientId=self._cid)
+                p.resetBasePositionAndOrientation(self._body, self._tether, orn, physicsClientId=self._cid)
+                p.resetBaseVelocity(self._body, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=self._cid)
+
+    def hold_in_place(self, anchor: Vec3 | None) -> None:
+        """A tether of zero length at ``anchor`` (m, NED; None: released): the rotors and the flight
+        controller keep working, the body's position is reset to the anchor after every physics step
+        and its velocity to zero (the ``body_stuck`` fault)."""
+        if anchor is None:
+            self._tether = None
+            return
+        x, y, z = anchor
+        self._tether = (float(y), float(x), self._rest_height - float(z))
 
     def state(self) -> VehicleState:
         self._check_open()

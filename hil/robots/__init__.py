@@ -1,0 +1,1 @@
+"""The robots' HIL harnesses (one :class:`hil.engine.RobotHarness` module per robot)."""

@@ -1,0 +1,296 @@
+"""One daemon lifecycle for every onboard daemon (in the style of ros2_control's lifecycle nodes).
+
+A daemon derives from :class:`LifecycleDaemon` and fills in its hooks; :meth:`LifecycleDaemon.run`
+is the one scaffold that drives them and writes each transition to the health file
+(``onboard.runtime.health.HEALTH_STATES``)::
+
+    configuring ──on_configure()──▶ inactive ──[realtime]── on_activate() ──▶ active
+        active: step(tick) at loop_rate_hz() (FixedRateLoop), or back to back when it is None,
+                until SIGTERM/SIGINT, request_stop() or step() returning False
+    active ──▶ deactivating ──on_deactivate()──▶ on_finalize() ──▶ finalized
+
+* ``on_configure``: open the links and the daemon's own outputs (the telemetry log and the health
+  file of :class:`~onboard.runtime.daemon.OutputConfig` are opened before it, as ``self.telemetry``
+  and ``self.health``);
+* ``[realtime]``: when the configuration has a ``realtime`` table (:class:`RealtimeConfig`), it is
+  applied between configure and activate, in the main thread that runs the loop: threads started
+  in ``on_configure`` (readers, the telemetry flusher) keep the default scheduling, threads started
+  later inherit it; the achieved :class:`RealtimeStatus` goes to the log and the health file
+  (``realtime``);
+* ``on_activate``: start driving (enable the motors, arm, start the readers);
+* ``step``: one period of work; ``set_safe(reason)`` marks the daemon "safe" (it keeps stepping
+  and holds the robot safe), ``set_active()`` back;
+* ``on_deactivate``: bring the robot to rest (runs whenever activation was attempted, also after
+  an error); ``on_finalize``: close everything (runs always).
+
+An exception from a hook puts the daemon in "fault" at once (health published, ``last_error``);
+deactivate and finalize still run, and :meth:`on_error` gives the exit code (default: the code of
+a :class:`LifecycleError`, 2 for an OSError of the outputs, 1 for anything else, logged with its
+traceback). A clean stop exits 0. The health fields of :meth:`health_fields` (and the loop's
+statistics under ``loop``) are published every ``output.health_period_s`` s and at each transition.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from collections.abc import Callable
+from pathlib import Path
+from types import FrameType
+from typing import Any, ClassVar, Generic, Literal, TypeVar
+
+from core.clock import Clock, WallClock
+from core.logging import get_logger
+from onboard.runtime.daemon import OutputConfig, daemon_main
+from onboard.runtime.health import HealthReporter, HealthState
+from onboard.runtime.loop import FixedRateLoop, LoopTick
+from onboard.runtime.realtime import RealtimeConfig, RealtimeStatus, apply_realtime
+from onboard.runtime.telemetry import TelemetryWriter
+
+__all__ = ["LifecycleDaemon", "LifecycleError", "OutputConfig", "Phase"]
+
+ConfigT = TypeVar("ConfigT")
+Phase = Literal["configure", "activate", "active", "deactivate", "finalize"]
+
+
+class LifecycleError(Exception):
+    """A hook's failure with its exit code (e.g. 2: configuration or set-up, 3: a link or source lost)."""
+
+    def __init__(self, message: str, code: int = 2) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+class LifecycleDaemon(Generic[ConfigT]):
+    """Base of a daemon: hooks (override) and the one run scaffold (:meth:`run`).
+
+    ``name``: the daemon's name (logger ``jetbridge.<name>``, telemetry ``/<name>/lifecycle`` and
+    ``/<name>/loop``); ``config_type``: its configuration dataclass (for :meth:`main`).
+    """
+
+    name: ClassVar[str] = "daemon"
+    config_type: ClassVar[type[Any]]
+
+    def __init__(self, config: ConfigT, *, clock: Clock | None = None) -> None:
+        self.config = config
+        self.clock: Clock = clock if clock is not None else WallClock()
+        self.log = get_logger(f"jetbridge.{self.name}")
+        self.health: HealthReporter = HealthReporter(None, clock=self.clock)
+        self.telemetry: TelemetryWriter | None = None
+        self.realtime_status: RealtimeStatus | None = None
+        self.loop: FixedRateLoop | None = None
+        self.stop_requested = False
+        self.last_error: str | None = None
+        self.state: HealthState = "configuring"
+
+    # ------------------------------------------------------------------------------ the hooks
+    def loop_rate_hz(self) -> float | None:
+        """Rate of ``step`` (Hz); None: call it back to back (a daemon paced by its input)."""
+        return None
+
+    def on_configure(self) -> None:
+        """Open the links and the daemon's own outputs."""
+
+    def on_activate(self) -> None:
+        """Start driving."""
+
+    def step(self, tick: LoopTick | None) -> bool | None:
+        """One period of work (``tick`` None when not on a fixed-rate loop); False stops the daemon."""
+        raise NotImplementedError
+
+    def on_deactivate(self) -> None:
+        """Bring the robot to rest."""
+
+    def on_finalize(self) -> None:
+        """Close everything that on_configure opened (also after a failed configure)."""
+
+    def health_fields(self) -> dict[str, Any]:
+        """Fields merged into the health file at each publication."""
+        return {}
+
+    def on_error(self, exc: Exception, phase: Phase) -> int:
+        """Log ``exc`` raised in ``phase`` and return the exit code (may set ``last_error``)."""
+        if isinstance(exc, LifecycleError):
+            self.log.error(f"{phase} failed: {exc}", extra={"error": str(exc), "phase": phase})
+            return exc.code
+        if isinstance(exc, OSError) and phase == "configure":
+            self.log.error(f"cannot set up the daemon: {exc}", extra={"error": str(exc), "phase": phase})
+            return 2
+        self.log.exception(f"{phase} failed", extra={"phase": phase})
+        return 1
+
+    def output_config(self) -> OutputConfig | None:
+        """The configuration's ``output`` table (an OutputConfig or a dataclass deriving from it)."""
+        out = getattr(self.config, "output", None)
+        return out if isinstance(out, OutputConfig) else None
+
+    def realtime_config(self) -> RealtimeConfig | None:
+        """The configuration's ``realtime`` table; None: scheduling left as it is."""
+        rt = getattr(self.config, "realtime", None)
+        return rt if isinstance(rt, RealtimeConfig) else None
+
+    # ------------------------------------------------------------------------------ for the hooks
+    def request_stop(self) -> None:
+        """Stop after the current step (thread- and signal-safe)."""
+        self.stop_requested = True
+        if self.loop is not None:
+            self.loop.stop()
+
+    def set_safe(self, reason: str) -> None:
+        """Mark the daemon "safe" (stopped driving on purpose, still running); logged once."""
+        if self.state != "safe":
+            self.log.warning(f"safe: {reason}", extra={"reason": reason})
+        self._set_state("safe", safe_reason=reason)
+
+    def set_active(self) -> None:
+        """Back to "active" after ``set_safe``."""
+        self._set_state("active", safe_reason=None)
+
+    def publish_health(self, *, force: bool = False) -> None:
+        """Publish the health file now if due (or ``force``), with :meth:`health_fields`."""
+        if not (force or self.health.due()):
+            return
+        fields = self.health_fields()
+        if self.loop is not None and self.loop.stats.ticks:
+            fields["loop"] = self.loop.stats.summary()
+        self.health.update(**fields)
+        line = self.health.maybe_publish(force=force)
+        if line is not None:
+            self.log.info(line)
+
+    # ------------------------------------------------------------------------------ the scaffold
+    def run(self) -> int:
+        """Drive the lifecycle to its end; the exit code (0: stopped cleanly)."""
+        previous = self._install_signals()
+        code, final = 0, "finalized"
+        activated = False
+        phase: Phase = "configure"
+        try:
+            out = self.output_config()
+            self.health = HealthReporter(out.health if out else None,
+                                         period=out.health_period_s if out else 1.0, clock=self.clock)
+            self._transition("configuring")
+            try:
+                self.telemetry = self._open_outputs(out)
+                self.on_configure()
+                self._transition("inactive")
+                if not self.stop_requested:
+                    phase, activated = "activate", True
+                    self._apply_realtime()
+                    self.on_activate()
+                    self._transition("active")
+                    phase = "active"
+                    self._run_active()
+            except Exception as exc:
+                code, final = self._fail(exc, phase), "fault"
+            if activated:
+                if final != "fault":
+                    self._transition("deactivating")
+                code, final = self._guarded(self.on_deactivate, "deactivate", code, final)
+            code, final = self._guarded(self.on_finalize, "finalize", code, final)
+        finally:
+            self._finish(final)  # type: ignore[arg-type]
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        return code
+
+    @classmethod
+    def main(cls, config_path: str | Path, *, log_format: str = "json", log_level: str = "INFO") -> int:
+        """Entry point of ``jetbridge daemon NAME --config FILE``: logging, configuration, run."""
+        return daemon_main(config_path, cls.config_type, lambda config: cls(config).run(), f"jetbridge.{cls.name}",
+                           log_format=log_format, log_level=log_level)
+
+    # ------------------------------------------------------------------------------ internals
+    def _install_signals(self) -> dict[int, Any]:
+        if threading.current_thread() is not threading.main_thread():
+            return {}
+
+        def _on_signal(signum: int, _frame: FrameType | None) -> None:
+            self.log.info("signal received; stopping", extra={"signal": signal.Signals(signum).name})
+            self.request_stop()
+
+        return {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    def _open_outputs(self, out: OutputConfig | None) -> TelemetryWriter | None:
+        if out is None:
+            return None
+        for path in (out.telemetry, out.health):
+            if path is not None:
+                path.parent.mkdir(parents=True, exist_ok=True)
+        return TelemetryWriter(out.telemetry) if out.telemetry is not None else None
+
+    def _set_state(self, state: HealthState, **fields: Any) -> None:
+        changed = state != self.state
+        self.state = state
+        self.health.update(state=state, **fields)
+        if changed and self.telemetry is not None:
+            self.telemetry.log(f"/{self.name}/lifecycle", {"state": state, **{k: v for k, v in fields.items()
+                                                                             if v is not None}})
+
+    def _transition(self, state: HealthState) -> None:
+        self._set_state(state)
+        self.publish_health(force=True)
+
+    def _apply_realtime(self) -> None:
+        cfg = self.realtime_config()
+        if cfg is None:
+            return
+        self.realtime_status = apply_realtime(cfg)
+        self.health.update(realtime=self.realtime_status.as_dict())
+        status = self.realtime_status
+        self.log.info(f"scheduling: {status.summary()}", extra={"realtime": status.as_dict()})
+
+    def _run_active(self) -> None:
+        rate = self.loop_rate_hz()
+        if rate is None:
+            while not self.stop_requested:
+                if self.step(None) is False:
+                    break
+                self.publish_health()
+            return
+
+        def body(tick: LoopTick) -> bool | None:
+            keep_going = self.step(tick)
+            self.publish_health()
+            return keep_going
+
+        self.loop = FixedRateLoop(rate, self.clock, body, name=f"{self.name}-loop")
+        if self.stop_requested:
+            return
+        try:
+            self.loop.run()
+        finally:
+            summary = self.loop.stats.summary()
+            self.log.info("loop statistics", extra={"loop": summary})
+            if self.telemetry is not None:
+                self.telemetry.log(f"/{self.name}/loop", summary)
+
+    def _fail(self, exc: Exception, phase: Phase) -> int:
+        code = self.on_error(exc, phase)
+        if self.last_error is None:
+            self.last_error = f"{type(exc).__name__}: {exc}"
+        self._set_state("fault", last_error=self.last_error)
+        try:
+            self.publish_health(force=True)
+        except Exception:  # a health file that cannot be written must not hide the fault
+            self.log.exception("cannot publish the fault")
+        return code
+
+    def _guarded(self, hook: Callable[[], None], phase: Phase, code: int, final: str) -> tuple[int, str]:
+        try:
+            hook()
+        except Exception as exc:
+            if final == "fault":  # the first error decides the exit code; this one is logged
+                self.log.exception(f"{phase} failed after an earlier fault", extra={"phase": phase})
+                return code, final
+            return self._fail(exc, phase), "fault"
+        return code, final
+
+    def _finish(self, final: HealthState) -> None:
+        try:
+            self._set_state(final, **({"last_error": self.last_error} if self.last_error else {}))
+            self.publish_health(force=True)
+        finally:
+            if self.telemetry is not None:
+                self.telemetry.close()
+                self.telemetry = None

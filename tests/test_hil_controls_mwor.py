@@ -1,0 +1,67 @@
+"""MWOR negative controls: a daemon that does nothing (idle), one that streams zero commands while
+logging the right reference and plausible events (zero-commands), and the real daemon driving
+another path (wrong-path) must each fail a tracking cell and a fault cell, for the stated reasons and
+without an error."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from hil.engine import load_harness, run_cell
+from hil.report import CellResult
+
+pytestmark = pytest.mark.hil
+
+CONTROLS = ("idle", "zero-commands", "wrong-path")
+#: Figures each control must fail in the tracking cell (and, with a link fault, in the fault cell).
+MUST_FAIL = {
+    ("idle", "none"): {"rms_position_error", "path_progress", "motion_start_offset", "heartbeat_timeouts"},
+    ("zero-commands", "none"): {"rms_position_error", "path_progress", "motion_start_offset"},
+    ("wrong-path", "none"): {"rms_position_error", "max_position_error", "path_progress"},
+    ("idle", "serial-unplug"): {"path_progress", "wheels_stopped_after_last_command", "link_recovery"},
+    ("zero-commands", "serial-unplug"): {"path_progress", "max_position_error_after_recovery"},
+    ("wrong-path", "serial-unplug"): {"path_progress", "max_position_error_before_fault"},
+}
+
+
+def _run(tmp_path: Path, scenario: str, fault: str, control: str, duration_s: float = 8.0) -> CellResult:
+    harness = load_harness("mwor")
+    fault_params = {"start_s": 2.0, "duration_s": 1.0} if fault == "serial-unplug" else None
+    params = {"duration_s": duration_s, **({"settle_s": 3.0} if fault == "serial-unplug" else {})}
+    spec = harness.cell_spec(scenario, fault, params=params, fault_params=fault_params, control=control)
+    return run_cell(tmp_path / spec.name, spec, progress=lambda _line: None)
+
+
+def _failed(result: CellResult) -> set[str]:
+    return {f.name for f in result.figures if f.judged and not f.passed}
+
+
+# every control on the tracking cell, the most deceptive one on the fault cell in the default run
+@pytest.mark.parametrize(("control", "fault"), [
+    *((c, "none") for c in CONTROLS),
+    *((c, "serial-unplug") if c == "zero-commands" else pytest.param(c, "serial-unplug", marks=pytest.mark.slow)
+      for c in CONTROLS)])
+def test_every_control_fails_a_tracking_and_a_fault_cell(tmp_path: Path, control: str, fault: str) -> None:
+    result = _run(tmp_path, "figure-eight", fault, control)
+    assert result.error is None, result.error
+    assert result.control == control
+    assert not result.verdict_without_expectation
+    assert MUST_FAIL[(control, fault)] <= _failed(result), result.failures()
+    # it failed on the judge's figures, not on a crash: both processes stopped cleanly
+    figures = {f.name: f for f in result.figures}
+    assert figures["simulator_exit_code"].value == 0 and figures["daemon_exit_code"].value == 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("control", CONTROLS)
+def test_every_control_fails_every_scenario_and_fault(tmp_path: Path, control: str) -> None:
+    """The exhaustive sweep: every scenario × fault with each control fails (none with an error)."""
+    harness = load_harness("mwor")
+    for scenario in harness.scenarios:
+        for fault in harness.fault_names():
+            result = _run(tmp_path, scenario, fault, control)
+            assert result.error is None, (scenario, fault, result.error)
+            assert not result.verdict_without_expectation, (scenario, fault)
+            assert _failed(result) & {"rms_position_error", "path_progress"}, (scenario, fault, result.failures())
