@@ -34,7 +34,7 @@ def test_straight_line_with_the_motion_controller(tmp_path: Path) -> None:
     """The CI cell: 2 m of the centre line, started 5° off its direction: progress, error, loop timing
     (judged here against one period, the rate holding; the matrices judge the 2 ms bar, which the
     pty of the simulated adapter can miss on a machine loaded beside the cell)."""
-    figures = check(run(tmp_path, "line-centre-motion", params={"length_m": 2.0, "loop_p99_limit_ms": 10.0}))
+    figures = check(run(tmp_path, "line-centre-motion", params={"length_m": 2.0, "period_error_p99_limit_ms": 10.0}))
     assert figures["path_progress"].value >= 1.85 and figures["path_completed"].value == 1.0
     assert figures["axes_idle_at_end"].value == 1.0 and figures["safety_trips"].value == 0.0
     assert figures["bus_frames_per_s"].value is not None and figures["bus_frames_per_s"].value > 500

@@ -148,7 +148,7 @@ class SphereParams:
     end_tolerance_m: float = 0.15
     progress_fraction: float = 0.5
     time_margin_s: float = 6.0
-    loop_p99_limit_ms: float = 2.0
+    period_error_p99_limit_ms: float = 2.0
     bus_load_limit_pct: float = 30.0
 
     def __post_init__(self) -> None:
@@ -388,7 +388,7 @@ def _loop_figures(sim: Mapping[str, list], start: float, end: float, plan: Fault
     figures = [
         Figure("loop_period_error_p50", stats[0], "ms", description="|Δt − 10 ms| of the Set_Input_Vel frames "
                "as they reached the controllers (simulator's record), median"),
-        Figure("loop_period_error_p99", stats[1], "ms", p.loop_p99_limit_ms if timed else None, "<=",
+        Figure("loop_period_error_p99", stats[1], "ms", p.period_error_p99_limit_ms if timed else None, "<=",
                "|Δt − 10 ms| of the Set_Input_Vel frames as they reached the controllers, 99th percentile"),
         Figure("loop_period_error_max", stats[2], "ms", description="largest |Δt − 10 ms| between frames"),
         Figure("commands_received", float(sum(len(t) for t in arrivals.values())), "",
