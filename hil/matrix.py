@@ -156,11 +156,6 @@ def register_robot(name: str, target: str) -> None:
     HARNESSES[name] = target
 
 
-def robot_api(robot: str) -> RobotHarness:
-    """The harness of ``robot`` (imported now); ValueError for an unknown robot."""
-    return load_harness(robot)
-
-
 # ----------------------------------------------------------------------------------------------- parsing
 
 
@@ -253,7 +248,7 @@ def parse_matrix(data: Mapping[str, Any], source: str = "<matrix>", default_name
             if validate:
                 if robot not in apis:
                     try:
-                        apis[robot] = robot_api(robot)
+                        apis[robot] = load_harness(robot)
                     except (ImportError, ValueError) as exc:
                         raise MatrixError(f"{where}: robot {robot!r}: cannot load its harness: {exc}") from None
                 _validate(cell, apis[robot], where)
