@@ -59,6 +59,14 @@ def test_every_robot_offers_the_three_negative_controls(harness: RobotHarness) -
         harness.cell_spec(scenario, control="sabotage")
 
 
+def test_an_unknown_robot_control_is_refused_with_the_known_names(harness: RobotHarness,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    from hil.controls import main as controls_main
+
+    assert controls_main([f"{harness.robot}.sabotage"]) == 2
+    assert "zero-commands" in capsys.readouterr().err
+
+
 def test_parameters_are_checked_the_same_way_for_every_robot(harness: RobotHarness) -> None:
     scenario = next(iter(harness.scenarios))
     numeric = [f.name for f in dataclasses.fields(harness.Params)

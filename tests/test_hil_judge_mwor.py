@@ -17,7 +17,6 @@ from hil.robots.mwor import (
     first_nonzero_command_time,
     outside_intervals,
     path_progress,
-    period_errors_ms,
     reference_origin,
     trajectory_config,
     velocity_write,
@@ -127,9 +126,8 @@ def test_path_progress_counts_the_arc_length_tracked_on_time() -> None:
     assert path_progress(np.zeros((10, 2)), np.zeros(10), 0.1) is None  # no arc length: nothing to judge
 
 
-def test_period_errors_outages_and_intervals() -> None:
+def test_outages_and_intervals() -> None:
     t = np.array([0.0, 0.01, 0.021, 0.03, 0.2, 0.21])
-    assert period_errors_ms(t, 0.01) == pytest.approx([0.0, 1.0, 1.0, 160.0, 0.0])
     assert command_outages(t, 0.05, t_end=0.22) == [(0.03, 0.2)]
     assert command_outages(t, 0.05, t_end=1.0)[-1] == (0.21, math.inf)
     keep = outside_intervals(np.arange(0.0, 10.0, 1.0), [(2.0, 3.0)], settle_s=2.0)

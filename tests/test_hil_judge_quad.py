@@ -20,7 +20,6 @@ from hil.robots.quad import (
     command_ends,
     commands_due,
     path_progress,
-    period_errors_ms,
     rebuild_goals,
 )
 from onboard.control.quad_commands import Pose
@@ -130,8 +129,7 @@ def test_path_progress_is_one_for_the_path_zero_for_a_held_vehicle_and_a_quarter
     assert path_progress(along, z, path[:1], -1.0, 0.15, 0.15) is None
 
 
-def test_period_errors_and_commands_due() -> None:
-    assert list(period_errors_ms(np.array([0.0, 0.01, 0.021, 0.03]), 0.01)) == pytest.approx([0.0, 1.0, 1.0])
+def test_commands_due() -> None:
     # forward 3.75 s + settle 1 s, turn 2.8125 s + settle 1 s, after a heartbeat and a margin
     assert commands_due(SCRIPTS["square"], COMMANDS, 1.0, 100.0, 100.0 + 1.5 + 4.75 + 3.8125 + 0.01) == 2
     assert commands_due(SCRIPTS["square"], COMMANDS, 1.0, None, 200.0) == 0
@@ -182,9 +180,9 @@ def test_no_offboard_flight_fails_with_the_reason() -> None:
 
 def test_stream_period_error_is_judged_from_arrival_times() -> None:
     good = _figures(H.judge_stream(Record.of(_flight(SCRIPTS["takeoff-land"])), P))
-    assert good["setpoint_period_error_p99"].passed and good["setpoint_rate"].passed
+    assert good["command_period_error_p99"].passed and good["setpoint_rate"].passed
     late = _figures(H.judge_stream(Record.of(_flight(SCRIPTS["takeoff-land"], jitter_s=0.008)), P))
-    assert not late["setpoint_period_error_p99"].passed
+    assert not late["command_period_error_p99"].passed
 
 
 def test_unsigned_judge_refusals_and_signed_acceptance() -> None:

@@ -22,7 +22,6 @@ from hil.robots.sphere import (
     goes_safe,
     judge_records,
     nominal_duration_s,
-    period_errors_ms,
     reference_progress,
 )
 
@@ -92,7 +91,7 @@ def test_a_ball_on_the_reference_passes() -> None:
     assert f["path_progress"].passed and f["path_progress"].value == pytest.approx(2.0, abs=0.01)
     assert f["path_completed"].value == 1.0
     assert f["rms_trajectory_error"].value == pytest.approx(0.0, abs=1e-9)
-    assert f["loop_period_error_p99"].value == pytest.approx(0.0, abs=1e-6)
+    assert f["command_period_error_p99"].value == pytest.approx(0.0, abs=1e-6)
     assert f["safety_trips"].value == 0.0
     assert verdict(figures).passed, verdict(figures).failures()
 
@@ -124,11 +123,10 @@ def test_no_recorded_start_is_no_verdict() -> None:
 
 
 def test_loop_timing_comes_from_the_controllers_record() -> None:
-    assert list(period_errors_ms([0.0, 0.01, 0.023, 0.03])) == pytest.approx([0.0, 3.0, 3.0])
     f = by_name(judge_records(record(on_reference, period_jitter_s=0.003), "line-centre-motion", PARAMS, NO_FAULT,
                               CODES))
-    assert f["loop_period_error_p99"].value == pytest.approx(3.0, abs=0.01)
-    assert not f["loop_period_error_p99"].passed
+    assert f["command_period_error_p99"].value == pytest.approx(3.0, abs=0.01)
+    assert not f["command_period_error_p99"].passed
 
 
 def test_an_axis_leaving_closed_loop_without_a_fault_is_a_safety_trip() -> None:

@@ -38,7 +38,7 @@ def test_straight_line_with_the_motion_controller(tmp_path: Path) -> None:
     assert figures["path_progress"].value >= 1.85 and figures["path_completed"].value == 1.0
     assert figures["axes_idle_at_end"].value == 1.0 and figures["safety_trips"].value == 0.0
     assert figures["bus_frames_per_s"].value is not None and figures["bus_frames_per_s"].value > 500
-    assert figures["loop_period_error_p99"].judged
+    assert figures["command_period_error_p99"].judged
 
 
 def test_stream_loss_disarms_by_the_watchdog(tmp_path: Path) -> None:

@@ -209,6 +209,21 @@ def _sim_endpoint() -> Iterator[str]:
         sim.close()
 
 
+def _wait_until_answering(path: str, timeout_s: float) -> None:
+    """Ping ``path`` until the device answers, as the daemon's start does: a simulator process
+    that has just written its endpoints may still be warming up its world on a loaded machine."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with OpenCRClient(path, response_timeout_s=0.2) as probe:
+                probe.identify()
+            return
+        except OpenCRError:
+            if time.monotonic() >= deadline:
+                raise
+            time.sleep(0.1)
+
+
 def _sim_process_endpoint() -> Iterator[str]:
     """The simulator as its own process, started as deployed (``jetbridge sim mwor``)."""
     from hil.engine import jetbridge_command
@@ -219,7 +234,9 @@ def _sim_process_endpoint() -> Iterator[str]:
         proc = ManagedProcess("simulator", [*jetbridge_command(), "sim", "mwor", "--endpoints", str(endpoints)],
                               Path(tmp) / "sim.log")
         try:
-            yield wait_for_endpoints(endpoints, proc, 60.0)["opencr"]
+            path = wait_for_endpoints(endpoints, proc, 60.0)["opencr"]
+            _wait_until_answering(path, 20.0)
+            yield path
         finally:
             assert proc.terminate(10.0) == 0, proc.log_tail()
 

@@ -89,6 +89,33 @@ def test_applied_in_child_process() -> None:
         assert st["fallback_reason"] is None
 
 
+_CHILD_THREADS = """
+import json, os, threading
+from onboard.runtime.realtime import RealtimeConfig, apply_realtime
+started, release, tids = threading.Event(), threading.Event(), []
+def worker():
+    tids.append(threading.get_native_id())
+    started.set()
+    release.wait(10)
+t = threading.Thread(target=worker); t.start(); started.wait(10)
+st = apply_realtime(RealtimeConfig(priority=41, lock_memory=False))
+print(json.dumps({"policy": st.policy, "earlier_thread": [os.sched_getscheduler(tids[0]) & ~os.SCHED_RESET_ON_FORK,
+                  os.sched_getparam(tids[0]).sched_priority]}))
+release.set(); t.join()
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux scheduling")
+def test_threads_started_before_get_the_policy_too() -> None:
+    # A thread left on SCHED_OTHER holding the GIL while the load preempts it stalls the loop.
+    if not _fifo_permitted():
+        pytest.skip("SCHED_FIFO not permitted here")
+    out = subprocess.run([sys.executable, "-c", _CHILD_THREADS], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60, check=True)
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res == {"policy": "fifo", "earlier_thread": [os.SCHED_FIFO, 41]}
+
+
 def test_other_changes_nothing() -> None:
     res = _child({"policy": "other", "lock_memory": False})
     assert res["status"] == {"policy": "other", "priority": 0, "memory_locked": False, "fallback_reason": None,

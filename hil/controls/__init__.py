@@ -15,7 +15,13 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+from onboard.runtime.config import load_config
+from onboard.runtime.telemetry import TelemetryWriter
 
 
 def write_health(path: Path, state: str = "active", **fields: object) -> None:
@@ -39,6 +45,46 @@ class StopFlag:
 
     def __bool__(self) -> bool:
         return self.stopped
+
+
+@dataclass
+class ControlSetup:
+    """What every robot control starts from: the daemon's own configuration, the stop flag, its
+    health file and telemetry log (the paths of the configuration's ``output`` table)."""
+
+    config: Any
+    stop: StopFlag
+    health_path: Path
+    telemetry: TelemetryWriter | None
+
+    def close(self, **final_health: object) -> None:
+        """Close the telemetry log and write the final health ("finalized")."""
+        if self.telemetry is not None:
+            self.telemetry.close()
+        write_health(self.health_path, "finalized", **final_health)
+
+
+def start_control(robot: str, name: str, description: str, config_type: type[Any],
+                  argv: list[str]) -> ControlSetup:
+    """Parse ``--config FILE`` (the robot daemon's TOML), load it as ``config_type`` and open the
+    outputs it names; the health file defaults to ``health.json`` beside the configuration."""
+    parser = argparse.ArgumentParser(prog=f"python -m hil.controls {robot}.{name}", description=description)
+    parser.add_argument("--config", type=Path, required=True, help=f"the {robot} daemon's TOML configuration")
+    args = parser.parse_args(argv)
+    config = load_config(args.config, config_type)
+    stop = StopFlag()
+    health_path = config.output.health or args.config.with_name("health.json")
+    telemetry = TelemetryWriter(config.output.telemetry) if config.output.telemetry else None
+    return ControlSetup(config, stop, health_path, telemetry)
+
+
+def dispatch(robot: str, controls: Mapping[str, Callable[[list[str]], int]], name: str, argv: list[str]) -> int:
+    """Run ``controls[name](argv)``; 2 (with the known names) for an unknown one."""
+    control = controls.get(name)
+    if control is None:
+        print(f"unknown {robot} control {name!r}; known: {', '.join(controls)}", file=sys.stderr)
+        return 2
+    return int(control(argv))
 
 
 def idle(argv: list[str]) -> int:

@@ -13,33 +13,24 @@
 
 from __future__ import annotations
 
-import argparse
 import contextlib
-from pathlib import Path
 
 import numpy as np
 
 from core.clock import WallClock
 from drivers.opencr import OpenCRClient, OpenCRError
-from hil.controls import StopFlag, write_health
+from hil.controls import dispatch, start_control, write_health
 from onboard.daemons.mwor import MworConfig
-from onboard.runtime.config import load_config
-from onboard.runtime.telemetry import TelemetryWriter
 
 #: Trajectory times (s) at which the control logs a plausible link loss and its recovery.
 FAKE_LINK_LOSS_S = (8.2, 10.4)
 
 
 def zero_commands(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m hil.controls mwor.zero-commands",
-                                     description="drive nothing while looking like the mwor daemon")
-    parser.add_argument("--config", type=Path, required=True, help="the mwor daemon's TOML config")
-    args = parser.parse_args(argv)
-    config = load_config(args.config, MworConfig)
-    stop = StopFlag()
+    setup = start_control("mwor", "zero-commands", "drive nothing while looking like the mwor daemon", MworConfig,
+                          argv)
+    config, stop, health_path, telemetry = setup.config, setup.stop, setup.health_path, setup.telemetry
     clock = WallClock()
-    health_path = config.output.health or args.config.with_name("health.json")
-    telemetry = TelemetryWriter(config.output.telemetry) if config.output.telemetry else None
     client = OpenCRClient(config.opencr.port, baudrate=config.opencr.baudrate,
                           response_timeout_s=config.opencr.response_timeout_s,
                           heartbeat_period_s=config.opencr.heartbeat_period_s, clock=clock.now)
@@ -99,8 +90,7 @@ def zero_commands(argv: list[str]) -> int:
         client.close()
         if telemetry is not None:
             telemetry.log("/mwor/event", {"event": "stopped"})
-            telemetry.close()
-        write_health(health_path, "finalized", control="zero-commands")
+        setup.close(control="zero-commands")
     return 0
 
 
@@ -109,8 +99,4 @@ CONTROLS = {"zero-commands": zero_commands}
 
 def main(name: str, argv: list[str]) -> int:
     """Run control ``name`` with ``argv``; 2 for an unknown name."""
-    control = CONTROLS.get(name)
-    if control is None:
-        print(f"unknown mwor control {name!r}; known: {', '.join(CONTROLS)}")
-        return 2
-    return control(argv)
+    return dispatch("mwor", CONTROLS, name, argv)

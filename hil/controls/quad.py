@@ -14,29 +14,19 @@
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import time
-from pathlib import Path
 
 from drivers.mavlink.client import TYPE_MASK_VELOCITY_YAW, MavlinkClient, MavlinkConfig, Setpoint
 from drivers.mavlink.errors import MavlinkError
-from hil.controls import StopFlag, write_health
+from hil.controls import dispatch, start_control, write_health
 from onboard.control.quad_commands import Pose, plan_command
 from onboard.daemons.quad import QuadConfig
-from onboard.runtime.config import load_config
-from onboard.runtime.telemetry import TelemetryWriter
 
 
 def zero_commands(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="python -m hil.controls quad.zero-commands",
-                                     description="fly nothing while looking like the quad daemon")
-    parser.add_argument("--config", type=Path, required=True, help="the quad daemon's TOML config")
-    args = parser.parse_args(argv)
-    config = load_config(args.config, QuadConfig)
-    stop = StopFlag()
-    health_path = config.output.health or args.config.with_name("health.json")
-    telemetry = TelemetryWriter(config.output.telemetry) if config.output.telemetry else None
+    setup = start_control("quad", "zero-commands", "fly nothing while looking like the quad daemon", QuadConfig, argv)
+    config, stop, health_path, telemetry = setup.config, setup.stop, setup.health_path, setup.telemetry
     client = MavlinkClient(MavlinkConfig(connection=config.link.connection, setpoint_hz=config.link.setpoint_hz,
                                          signing_key_file=config.link.signing_key_file, peer=config.link.peer))
     commands = config.flight.commands
@@ -82,8 +72,7 @@ def zero_commands(argv: list[str]) -> int:
         client.close()
         if telemetry is not None:
             telemetry.log("/quad/summary", {"commands_done": len(commands), "position_error_max_m": 0.002})
-            telemetry.close()
-        write_health(health_path, "finalized", phase="landed", **fields)
+        setup.close(phase="landed", **fields)
     return 0
 
 
@@ -91,6 +80,5 @@ CONTROLS = {"zero-commands": zero_commands}
 
 
 def main(name: str, argv: list[str]) -> int:
-    if name not in CONTROLS:
-        raise SystemExit(f"unknown quad control {name!r}; known: {', '.join(CONTROLS)}")
-    return CONTROLS[name](argv)
+    """Run control ``name`` with ``argv``; 2 for an unknown name."""
+    return dispatch("quad", CONTROLS, name, argv)

@@ -13,28 +13,18 @@ that reads the simulator's record must fail it.
 
 from __future__ import annotations
 
-import argparse
 import time
-from pathlib import Path
 
-from hil.controls import StopFlag, write_health
-
-CONTROLS = ("zero-commands",)
+from hil.controls import dispatch, start_control, write_health
 
 
 def zero_commands(argv: list[str]) -> int:
     from core.clock import WallClock
     from onboard.daemons.sphere import SphereConfig, open_client
-    from onboard.runtime.config import load_config
-    from onboard.runtime.telemetry import TelemetryWriter
 
-    parser = argparse.ArgumentParser(prog="python -m hil.controls sphere.zero-commands")
-    parser.add_argument("--config", type=Path, required=True, help="the sphere daemon's TOML configuration")
-    args = parser.parse_args(argv)
-    config = load_config(args.config, SphereConfig)
-    stop = StopFlag()
-    health_path = config.output.health
-    telemetry = TelemetryWriter(config.output.telemetry) if config.output.telemetry else None
+    setup = start_control("sphere", "zero-commands", "drive nothing while looking like the sphere daemon",
+                          SphereConfig, argv)
+    config, stop, health_path, telemetry = setup.config, setup.stop, setup.health_path, setup.telemetry
     client, _imu = open_client(config, WallClock())
     try:
         client.bring_up()
@@ -70,15 +60,13 @@ def zero_commands(argv: list[str]) -> int:
         client.close()
         if telemetry is not None:
             telemetry.log("/sphere/event", {"event": "stopped"})
-            telemetry.close()
-        if health_path is not None:
-            write_health(health_path, "finalized", control="zero-commands")
+        setup.close(control="zero-commands")
     return 0
+
+
+CONTROLS = {"zero-commands": zero_commands}
 
 
 def main(name: str, argv: list[str]) -> int:
     """Run control ``name`` with ``argv``; 2 for an unknown one."""
-    if name == "zero-commands":
-        return zero_commands(argv)
-    print(f"unknown sphere control {name!r}; known: {', '.join(CONTROLS)}")
-    return 2
+    return dispatch("sphere", CONTROLS, name, argv)

@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from faults.clock import PlanClock
 from faults.plans import FaultPlan, FaultWindow
 
 #: Bytes from the daemon towards the simulated device.
@@ -201,7 +202,8 @@ class PtyRelay:
         for window in self.plan.windows:
             window_direction(window)  # fails early on a bad parameter
         self.upstream_path = upstream_path
-        self.t0 = t0
+        #: The plan's t = 0 on the relay's clock (the one plan clock of ``faults``).
+        self.plan_clock = PlanClock(t0)
         self.log = log or logging.getLogger(f"jetbridge.hil.{name}")
         self.name = name
         self._clock = clock
@@ -233,16 +235,20 @@ class PtyRelay:
     def plugged(self) -> bool:
         return self._daemon.plugged
 
+    @property
+    def t0(self) -> float | None:
+        """The scenario's start (s, the relay's clock), None before it is known."""
+        return self.plan_clock.t0
+
     def set_t0(self, t0: float) -> None:
         """The scenario starts at ``t0`` (s, the relay's clock): fault windows count from here."""
         with self._lock:
-            self.t0 = t0
+            self.plan_clock.start_at(t0)
         os.write(self._stop_w, b"t")  # wake the thread: the next window edge has moved
 
     def plan_time(self, now: float | None = None) -> float | None:
         """Seconds since the scenario's start, or None before it is known."""
-        now = self._clock() if now is None else now
-        return None if self.t0 is None else now - self.t0
+        return self.plan_clock.plan_time(self._clock() if now is None else now)
 
     def start(self) -> PtyRelay:
         if self._closed:
@@ -342,9 +348,10 @@ class PtyRelay:
 
     # --- the thread --------------------------------------------------------------------------
     def _next_edge(self, now: float) -> float:
-        if self.t0 is None:
+        t0 = self.t0
+        if t0 is None:
             return math.inf
-        times = [self.t0 + t for w in self.plan.windows for t in (w.start_s, w.end_s) if self.t0 + t > now]
+        times = [t0 + t for w in self.plan.windows for t in (w.start_s, w.end_s) if t0 + t > now]
         return min(times, default=math.inf)
 
     def _note_windows(self, now: float) -> None:

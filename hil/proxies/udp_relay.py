@@ -45,6 +45,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+from faults.clock import PlanClock
 from faults.plans import FaultPlan, FaultWindow
 
 UDP_FAULTS = frozenset({"loss", "delay", "duplicate", "reorder", "partition"})
@@ -110,7 +111,7 @@ class UdpRelay:
         self.target = ("127.0.0.1", int(target_port))
         self._clock = clock
         self._scenario_on_start = scenario_started
-        self._t0: float | None = None
+        self._plan_clock = PlanClock()  # the plan's t = 0 on ``clock``
         self._t0_wall: float | None = None
         self._source: tuple[str, int] | None = None
         self.stats: dict[str, Counter[str]] = {d: Counter() for d in DIRECTIONS}
@@ -153,8 +154,9 @@ class UdpRelay:
         """Start the plan's clock: t = 0 now (or at monotonic time ``at``)."""
         with self._lock:
             now = self._clock()
-            self._t0 = now if at is None else float(at)
-            self._t0_wall = time.time() - (now - self._t0)
+            t0 = now if at is None else float(at)
+            self._plan_clock.start_at(t0)
+            self._t0_wall = time.time() - (now - t0)
         self._wake()
 
     @property
@@ -193,9 +195,7 @@ class UdpRelay:
 
     def plan_time(self, now: float | None = None) -> float | None:
         """Seconds since the scenario start (None before it)."""
-        if self._t0 is None:
-            return None
-        return (self._clock() if now is None else now) - self._t0
+        return self._plan_clock.plan_time(self._clock() if now is None else now)
 
     def window_records(self) -> list[dict[str, Any]]:
         """Each fault window with its actual wall-clock start/end and what it did (counts)."""

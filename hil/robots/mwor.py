@@ -55,6 +55,7 @@ import numpy as np
 
 from drivers.opencr import control_table as ct
 from hil.engine import CellRun, RobotHarness, exit_code_figures, jetbridge_command
+from hil.judging import command_period_figures, period_errors_ms
 from hil.proxies.pty_relay import TO_DEVICE
 from hil.proxies.serial_relay import SerialRelay
 from hil.report import Figure
@@ -227,11 +228,6 @@ def outside_intervals(t: np.ndarray, intervals: Sequence[tuple[float, float]], s
     for start, end in intervals:
         keep &= ~((t >= start) & (t < end + settle_s))
     return keep
-
-
-def period_errors_ms(arrivals: np.ndarray, period_s: float) -> np.ndarray:
-    """|interval − period| (ms) between consecutive arrivals (s)."""
-    return np.abs(np.diff(np.sort(np.asarray(arrivals, dtype=np.float64))) - period_s) * 1e3
 
 
 def wheel_stop_reaction(write_t: np.ndarray, goal_t: np.ndarray, goal_zero: np.ndarray,
@@ -501,8 +497,8 @@ class MworHarness(RobotHarness):
 
         reads = span(np.array([r.t for r in sim.get("/sim/opencr/read", [])]))
         writes = span(vel_t)
-        cycle = period_errors_ms(reads, period) if len(reads) > 1 else np.array([])
-        write_err = period_errors_ms(writes, period) if len(writes) > 1 else np.array([])
+        cycle = period_errors_ms(reads, period)
+        write_err = period_errors_ms(writes, period)
         gaps = np.diff(np.sort(writes)) if len(writes) > 1 else np.array([])
         goals = sim.get("/sim/opencr/goal", [])
         stale = [g for g in goals if g.payload.get("reason") == "heartbeat_stale" and t0 <= g.t <= end]
@@ -512,11 +508,8 @@ class MworHarness(RobotHarness):
         under_load = "cpu_load" in kinds
         first = "the first packet of each control cycle (its state READ) arriving at the device"
         return [
-            Figure("command_period_error_p50", _stat(cycle, 50), "ms",
-                   description=f"|interval − period| between {first}, median"),
-            Figure("command_period_error_p99", _stat(cycle, 99), "ms", p.period_error_p99_limit_ms if under_load
-                   else None, "<=", "the same, 99th percentile (judged under cpu-load)"),
-            Figure("command_period_error_max", _stat(cycle, None), "ms", description="the same, largest"),
+            *command_period_figures(cycle, what=first,
+                                    limit_ms=p.period_error_p99_limit_ms if under_load else None),
             Figure("velocity_write_period_error_p99", _stat(write_err, 99), "ms",
                    description="|interval − period| between velocity WRITEs arriving at the device (after the "
                    "READ's round trip), 99th percentile"),
@@ -646,7 +639,8 @@ class MworHarness(RobotHarness):
         return [Figure(name, value, unit, description=text, source="daemon") for name, value, unit, text in (
             ("odometry_max_error", est_err, "m", "largest distance of the daemon's pose estimate from ground truth"),
             ("loop_late_p99", stats.get("late_p99_ms"), "ms", "99th percentile of tick start − deadline"),
-            ("loop_period_error_p99", stats.get("period_err_p99_ms"), "ms", "99th percentile of |period − nominal|"),
+            ("daemon_loop_period_error_p99", stats.get("period_err_p99_ms"), "ms",
+             "99th percentile of |period − nominal|"),
             ("loop_overruns", stats.get("overruns"), "", "control ticks that started after the next deadline"),
             ("daemon_cpu", health.get("cpu_percent"), "% of one core", "process CPU time / wall time"),
             ("driver_cycle_p50", health.get("driver_cycle_p50_ms"), "ms", "READ of the block + velocity WRITE"),

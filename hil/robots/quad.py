@@ -69,6 +69,7 @@ import numpy as np
 
 from drivers.mavlink.signing import write_signing_key
 from hil.engine import CellRun, RobotHarness, exit_code_figures, jetbridge_command
+from hil.judging import command_period_figures, period_errors_ms
 from hil.process import ProcessFailedError, free_udp_port, read_json
 from hil.proxies.udp_relay import UDP_FAULTS, UdpRelay, windows_on_axis
 from hil.report import Figure
@@ -268,20 +269,9 @@ def path_progress(truth_xy: np.ndarray, truth_z: np.ndarray, path_xy: np.ndarray
     return float(arc[j] / total)
 
 
-def period_errors_ms(arrivals: np.ndarray, period_s: float) -> np.ndarray:
-    """|interval − period| (ms) of consecutive arrival times (s)."""
-    if len(arrivals) < 2:
-        return np.zeros(0)
-    return np.abs(np.diff(arrivals) - period_s) * 1e3
-
-
 def _ms_difference(a: int, b: int) -> int:
     """a − b for 32-bit millisecond stamps that may wrap."""
     return (int(a) - int(b) + 2**31) % 2**32 - 2**31
-
-
-def _pct(values: np.ndarray, q: float) -> float | None:
-    return float(np.percentile(values, q)) if len(values) else None
 
 
 @dataclass
@@ -670,12 +660,8 @@ class QuadHarness(RobotHarness):
         return [
             Figure("setpoint_rate", rate, "Hz", p.rate_fraction_min * p.setpoint_hz, ">=",
                    "setpoints the autopilot received per second, OFFBOARD → land command"),
-            Figure("setpoint_period_error_p50", _pct(errors, 50), "ms",
-                   description="|arrival interval − period| at the autopilot (kernel receive times)"),
-            Figure("setpoint_period_error_p99", _pct(errors, 99), "ms", p.period_error_p99_limit_ms, "<=",
-                   "the same, 99th percentile"),
-            Figure("setpoint_period_error_max", float(errors.max()) if len(errors) else None, "ms",
-                   description="the same, worst"),
+            *command_period_figures(errors, what="setpoints arriving at the autopilot (kernel receive times)",
+                                    limit_ms=p.period_error_p99_limit_ms),
             Figure("setpoint_gap_max", float(np.max(np.diff(arrivals))) if len(arrivals) > 1 else None, "s",
                    p.offboard_loss_s / 2, "<=", "longest silence of the stream (half of COM_OF_LOSS_T)"),
             Figure("failsafes", float(len(failsafes)), "", 0.0, "<=",
@@ -1049,4 +1035,4 @@ def send_unsigned_probe(port: int, height_m: float, timeout_s: float = 10.0) -> 
 
 
 __all__ = ["FLYING", "SCENARIOS", "SCRIPTS", "WRONG_SCRIPTS", "QuadHarness", "QuadParams", "Record",
-           "command_ends", "commands_due", "path_progress", "period_errors_ms", "rebuild_goals"]
+           "command_ends", "commands_due", "path_progress", "rebuild_goals"]

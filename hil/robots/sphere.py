@@ -50,7 +50,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar
@@ -61,6 +61,7 @@ from drivers.canmotor.protocol import AxisError, AxisState
 from faults.catalogue import fault_plan
 from faults.plans import FaultPlan
 from hil.engine import CellRun, CellSpecError, RobotHarness
+from hil.judging import command_period_figures, period_errors_ms
 from hil.process import ProcessFailedError, read_json
 from hil.report import Figure
 from onboard.control.sphere_paths import ReferencePath, make_path
@@ -204,12 +205,6 @@ def float32(value: float) -> float:
 def corrupted_input_vel(applied: list[tuple[int, float]], commanded: Mapping[int, set[float]]) -> int:
     """Set_Input_Vel values (node, rev/s) applied that were never commanded (float32; zero always counts)."""
     return sum(1 for node, value in applied if value != 0.0 and float32(value) not in commanded.get(node, set()))
-
-
-def period_errors_ms(times: Sequence[float], period_s: float = STREAM_PERIOD_S) -> np.ndarray:
-    """|Δt − period| (ms) of successive arrival times (s)."""
-    t = np.sort(np.asarray(times, dtype=np.float64))
-    return np.abs(np.diff(t) - period_s) * 1e3 if len(t) > 1 else np.zeros(0)
 
 
 def progress_along(path: ReferencePath, xy: np.ndarray) -> np.ndarray:
@@ -379,18 +374,15 @@ def input_vel_times(sim: Mapping[str, list], start: float, end: float) -> dict[i
 def _loop_figures(sim: Mapping[str, list], start: float, end: float, plan: FaultPlan, p: SphereParams,
                   interrupted: bool, kill_wall: float | None) -> list[Figure]:
     arrivals = input_vel_times(sim, start, end)
-    errors = np.concatenate([period_errors_ms(t) for t in arrivals.values()]) if arrivals else np.zeros(0)
+    errors = np.concatenate([period_errors_ms(t, STREAM_PERIOD_S) for t in arrivals.values()]) if arrivals \
+        else np.zeros(0)
     # judged over full runs without a link fault; a run cut short by a fault or the kill is too
     # short for a 99th percentile and ends in the daemon's own stop
     timed = not interrupted and not plan.kinds & {"frame_loss", "error_frames", "bus_off"}
-    stats = (None, None, None) if len(errors) < 10 else (
-        float(np.percentile(errors, 50)), float(np.percentile(errors, 99)), float(np.max(errors)))
     figures = [
-        Figure("loop_period_error_p50", stats[0], "ms", description="|Δt − 10 ms| of the Set_Input_Vel frames "
-               "as they reached the controllers (simulator's record), median"),
-        Figure("loop_period_error_p99", stats[1], "ms", p.period_error_p99_limit_ms if timed else None, "<=",
-               "|Δt − 10 ms| of the Set_Input_Vel frames as they reached the controllers, 99th percentile"),
-        Figure("loop_period_error_max", stats[2], "ms", description="largest |Δt − 10 ms| between frames"),
+        *command_period_figures(errors, what="the Set_Input_Vel frames as they reached the controllers "
+                                "(simulator's record; each node's stream)",
+                                limit_ms=p.period_error_p99_limit_ms if timed else None),
         Figure("commands_received", float(sum(len(t) for t in arrivals.values())), "",
                description="Set_Input_Vel frames the controllers received during the run"),
     ]

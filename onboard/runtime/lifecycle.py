@@ -13,11 +13,12 @@ is the one scaffold that drives them and writes each transition to the health fi
   file of :class:`~onboard.runtime.daemon.OutputConfig` are opened before it, as ``self.telemetry``
   and ``self.health``);
 * ``[realtime]``: when the configuration has a ``realtime`` table (:class:`RealtimeConfig`), it is
-  applied between configure and activate, in the main thread that runs the loop: threads started
-  in ``on_configure`` (readers, the telemetry flusher) keep the default scheduling, threads started
-  later inherit it; the achieved :class:`RealtimeStatus` goes to the log and the health file
-  (``realtime``);
-* ``on_activate``: start driving (enable the motors, arm, start the readers);
+  applied between configure and activate to every thread of the process (threads started in
+  ``on_configure``, readers and the telemetry flusher, included; threads started later inherit
+  it); the achieved :class:`RealtimeStatus` goes to the log and the health file (``realtime``);
+* ``on_activate``: start driving (enable the motors, arm, start the readers); after it, every
+  object made so far goes to the collector's permanent generation (``gc.freeze``), so a full
+  collection never walks the start-up's modules and configuration and stalls a period;
 * ``step``: one period of work; ``set_safe(reason)`` marks the daemon "safe" (it keeps stepping
   and holds the robot safe), ``set_active()`` back;
 * ``on_deactivate``: bring the robot to rest (runs whenever activation was attempted, also after
@@ -32,6 +33,7 @@ statistics under ``loop``) are published every ``output.health_period_s`` s and 
 
 from __future__ import annotations
 
+import gc
 import signal
 import threading
 from collections.abc import Callable
@@ -178,6 +180,8 @@ class LifecycleDaemon(Generic[ConfigT]):
                     phase, activated = "activate", True
                     self._apply_realtime()
                     self.on_activate()
+                    gc.collect()
+                    gc.freeze()
                     self._transition("active")
                     phase = "active"
                     self._run_active()

@@ -14,12 +14,14 @@ The choice, ``[realtime]`` in a daemon's TOML configuration (:class:`RealtimeCon
     priority = 50        # SCHED_FIFO priority, 1..99; below the kernel's IRQ threads (50 is their default)
     lock_memory = true   # mlockall(MCL_CURRENT | MCL_FUTURE)
     fallback_nice = -10  # nice value tried when SCHED_FIFO is refused (0: do not change)
+    switch_interval_s = 0.0005  # sys.setswitchinterval: a thread waits at most this for the GIL
 
-:func:`apply_realtime` applies it to the calling thread (call it in the main thread before starting
-any other thread: threads made afterwards inherit the policy; children of a fork do not, as
-``SCHED_RESET_ON_FORK`` is set). It never raises for lack of permission: when SCHED_FIFO is refused
-(EPERM: no CAP_SYS_NICE and RLIMIT_RTPRIO below the priority, or a container or cgroup without a
-real-time budget) the thread stays on SCHED_OTHER, a negative nice value is tried
+:func:`apply_realtime` applies it to every thread of the process, those already running included
+(threads made afterwards inherit the policy; children of a fork do not, as ``SCHED_RESET_ON_FORK``
+is set): a thread left on SCHED_OTHER that holds the GIL while the load preempts it would stall the
+loop (priority inversion through the interpreter lock). It never raises for lack of permission:
+when SCHED_FIFO is refused (EPERM: no CAP_SYS_NICE and RLIMIT_RTPRIO below the priority, or a
+container or cgroup without a real-time budget) the threads stay on SCHED_OTHER, a negative nice value is tried
 (``fallback_nice``; needs CAP_SYS_NICE or RLIMIT_NICE), and :class:`RealtimeStatus` says what was
 applied and why not the rest (``fallback_reason``). A refused ``mlockall`` (EPERM, or ENOMEM under
 a small RLIMIT_MEMLOCK) leaves memory unlocked and is named the same way. The daemon logs the status
@@ -44,13 +46,17 @@ Without a unit, ``ulimit -r 60 -l unlimited`` in the shell that starts the daemo
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import dataclasses
 import errno
 import logging
+import math
 import os
 import resource
+import sys
+import threading
 from typing import Any, Literal
 
 from onboard.runtime.config import bounded
@@ -74,6 +80,9 @@ class RealtimeConfig:
     lock_memory: bool = dataclasses.field(
         default=True, metadata={"doc": "mlockall(MCL_CURRENT | MCL_FUTURE): no page faults in the loop"})
     fallback_nice: int = bounded(-10, ge=-20, le=0, doc="nice value tried when SCHED_FIFO is refused (0: none)")
+    switch_interval_s: float = bounded(
+        0.0005, gt=0.0, le=0.1,
+        doc="interpreter switch interval (s): the longest a thread waits for the GIL another holds")
 
     def __post_init__(self) -> None:
         if self.policy not in ("fifo", "other"):
@@ -83,6 +92,9 @@ class RealtimeConfig:
         if isinstance(self.fallback_nice, bool) or not isinstance(self.fallback_nice, int) \
                 or not -20 <= self.fallback_nice <= 0:
             raise ValueError(f"fallback_nice must be an integer in -20..0, got {self.fallback_nice!r}")
+        if isinstance(self.switch_interval_s, bool) or not isinstance(self.switch_interval_s, int | float) \
+                or not math.isfinite(self.switch_interval_s) or not 0.0 < self.switch_interval_s <= 0.1:
+            raise ValueError(f"switch_interval_s must be in (0, 0.1] s, got {self.switch_interval_s!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,16 +150,40 @@ def _rtprio_hint() -> str:
     return f"; RLIMIT_RTPRIO={lim}, set LimitRTPRIO= in the systemd unit or run with CAP_SYS_NICE"
 
 
-def _set_fifo(priority: int) -> None:
-    """SCHED_FIFO at ``priority`` for the calling thread (raises OSError when refused)."""
+def _process_threads() -> list[int]:
+    """Kernel thread ids of this process's other threads (``/proc/self/task``; [] without procfs)."""
+    own = threading.get_native_id()
+    try:
+        return [tid for tid in (int(name) for name in os.listdir("/proc/self/task")) if tid != own]
+    except (OSError, ValueError):
+        return []
+
+
+def _set_fifo_on(tid: int, priority: int) -> None:
+    """SCHED_FIFO at ``priority`` for thread ``tid`` (0: the calling one); raises OSError when refused."""
     flags = getattr(os, "SCHED_RESET_ON_FORK", 0)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO | flags, os.sched_param(priority))
+        os.sched_setscheduler(tid, os.SCHED_FIFO | flags, os.sched_param(priority))
     except OSError as exc:
         if flags and exc.errno == errno.EINVAL:  # a kernel without SCHED_RESET_ON_FORK
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         else:
             raise
+
+
+def _set_fifo(priority: int) -> None:
+    """SCHED_FIFO at ``priority`` for the calling thread and every thread already running in the
+    process (raises OSError when the calling thread's is refused).
+
+    Every thread that can hold the interpreter lock must share the policy: a thread of the default
+    policy that holds the GIL when the load preempts it stalls the real-time loop until the
+    scheduler runs it again (priority inversion through the GIL), which on a busy computer is
+    milliseconds. A thread that has exited in the meantime (ESRCH) is skipped.
+    """
+    _set_fifo_on(0, priority)
+    for tid in _process_threads():
+        with contextlib.suppress(ProcessLookupError):
+            _set_fifo_on(tid, priority)
 
 
 def _mlockall(flags: int) -> None:
@@ -168,12 +204,16 @@ def _memlock_hint() -> str:
 
 
 def apply_realtime(cfg: RealtimeConfig) -> RealtimeStatus:
-    """Apply ``cfg`` to the calling thread and process; never raises for lack of permission.
+    """Apply ``cfg`` to every thread of the process; never raises for lack of permission.
 
     Returns the achieved :class:`RealtimeStatus`; every part refused is named in
     ``fallback_reason`` (and logged as a warning).
     """
     reasons: list[str] = []
+    # A loop thread that wakes while another thread runs Python waits for the interpreter lock until
+    # the holder is asked to drop it, after the switch interval (5 ms by default): a period error
+    # the device sees. It is set whatever the policy.
+    sys.setswitchinterval(cfg.switch_interval_s)
     if cfg.policy == "fifo":
         try:
             _set_fifo(cfg.priority)
