@@ -39,7 +39,7 @@ from onboard.runtime.telemetry import TelemetryWriter
 from sim_backends.mecanum_world import MecanumWorld, MecanumWorldConfig
 from sim_backends.opencr.device import SimulatedOpenCR
 from sim_backends.opencr.protocol2 import build_packet
-from sim_backends.opencr.pty_link import PtySerialEndpoint
+from sim_backends.transport.pty import PtySerialEndpoint
 
 if TYPE_CHECKING:
     from core.clock import SimClock

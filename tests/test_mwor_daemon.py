@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import struct
 from collections.abc import Iterator
@@ -15,7 +16,7 @@ from core.clock import SimClock
 from drivers.opencr import OpenCRClient
 from onboard.daemons.mwor import MworConfig, MworDaemon, OpenCRLinkConfig, TrajectoryConfig, main
 from onboard.runtime.health import HealthReporter
-from onboard.runtime.loop import FixedRateLoop
+from onboard.runtime.loop import FixedRateLoop, LoopTick
 from onboard.runtime.telemetry import TelemetryWriter, read_telemetry
 from sim_backends.mwor_sim import LockstepMworSimulator
 
@@ -32,13 +33,40 @@ def lockstep() -> Iterator[tuple[SimClock, LockstepMworSimulator]]:
 
 def _daemon(clock: SimClock, sim: LockstepMworSimulator, trajectory: TrajectoryConfig,
             tmp_path: Path | None = None, rate_hz: float = 50.0) -> MworDaemon:
+    """The daemon on a test-owned loop: the outputs the lifecycle scaffold would open, set here."""
     config = MworConfig(opencr=OpenCRLinkConfig(port=sim.serial_path),
                         trajectory=trajectory)
     config = replace(config, control=replace(config.control, rate_hz=rate_hz))
     client = OpenCRClient(sim.serial_path, clock=clock.now, heartbeat_period_s=config.opencr.heartbeat_period_s)
-    telemetry = TelemetryWriter(tmp_path / "daemon.mcap", clock=clock) if tmp_path else None
-    health = HealthReporter(tmp_path / "health.json", clock=clock) if tmp_path else None
-    return MworDaemon(config, client, clock, telemetry, health)
+    daemon = MworDaemon(config, client=client, clock=clock)
+    if tmp_path:
+        daemon.telemetry = TelemetryWriter(tmp_path / "daemon.mcap", clock=clock)
+        daemon.health = HealthReporter(tmp_path / "health.json", clock=clock)
+    return daemon
+
+
+def _start(daemon: MworDaemon) -> None:
+    """Configure and activate, as ``run`` does before its loop."""
+    daemon.on_configure()
+    daemon.on_activate()
+
+
+def _loop(daemon: MworDaemon, clock: SimClock) -> FixedRateLoop:
+    """The scaffold's loop body: one step, then the health publication when due."""
+    def body(tick: LoopTick) -> bool:
+        keep_going = daemon.step(tick)
+        daemon.publish_health()
+        return keep_going
+
+    return FixedRateLoop(daemon.loop_rate_hz(), clock, body)
+
+
+def _shutdown(daemon: MworDaemon) -> None:
+    """Deactivate and finalize, as ``run`` does after its loop, and close the telemetry."""
+    daemon.on_deactivate()
+    daemon.on_finalize()
+    if daemon.telemetry is not None:
+        daemon.telemetry.close()
 
 
 def _errors(sim: LockstepMworSimulator, daemon: MworDaemon, t_start: float, duration: float) -> np.ndarray:
@@ -55,11 +83,10 @@ def test_pi_law_tracks_a_circle_in_simulated_time(lockstep, tmp_path: Path) -> N
     clock, sim = lockstep
     traj = TrajectoryConfig(kind="circle", duration=12.0, start_delay_s=0.5, radius=0.6, heading="tangent")
     daemon = _daemon(clock, sim, traj, tmp_path)
-    daemon.start()
+    _start(daemon)
     t0 = clock.now() + 0.5
-    stats = FixedRateLoop(50.0, clock, daemon.step).run(duration=13.5)
-    daemon.shutdown()
-    daemon.telemetry.close()
+    stats = _loop(daemon, clock).run(duration=13.5)
+    _shutdown(daemon)
     errors = _errors(sim, daemon, t0, 12.0)
     assert len(errors) > 500
     rms = float(np.sqrt(np.mean(errors**2)))
@@ -84,10 +111,10 @@ def test_tracks_on_a_slippery_floor(lockstep) -> None:
     sim.world.set_friction_scale(0.3)
     traj = TrajectoryConfig(kind="line", duration=8.0, start_delay_s=0.2, speed=0.25)
     daemon = _daemon(clock, sim, traj)
-    daemon.start()
+    _start(daemon)
     t0 = clock.now() + 0.2
-    FixedRateLoop(50.0, clock, daemon.step).run(duration=8.2)
-    daemon.shutdown()
+    _loop(daemon, clock).run(duration=8.2)
+    _shutdown(daemon)
     errors = _errors(sim, daemon, t0, 8.0)
     assert np.mean(errors[-50:]) < 0.02
 
@@ -96,8 +123,8 @@ def test_lost_board_stops_the_wheels_and_the_daemon_recovers(lockstep, tmp_path:
     clock, sim = lockstep
     traj = TrajectoryConfig(kind="line", duration=30.0, start_delay_s=0.0, speed=0.2)
     daemon = _daemon(clock, sim, traj, tmp_path)
-    daemon.start()
-    loop = FixedRateLoop(50.0, clock, daemon.step)
+    _start(daemon)
+    loop = _loop(daemon, clock)
     loop.run(duration=2.0)
     assert daemon.link_up and np.any(sim.device.wheel_goals != 0.0)
     sim.device.responsive = False  # the board hangs: answers nothing
@@ -108,13 +135,14 @@ def test_lost_board_stops_the_wheels_and_the_daemon_recovers(lockstep, tmp_path:
     stale = [g for g in sim.device.goal_log if g.reason == "heartbeat_stale"]
     assert stale and stale[0].time - t_hang <= 0.52
     assert np.all(sim.device.wheel_goals == 0.0)
-    assert '"fault"' in (tmp_path / "health.json").read_text()
+    health = json.loads((tmp_path / "health.json").read_text())  # the daemon holds the robot safe, still running
+    assert health["state"] == "safe" and health["link"] == "lost" and "link lost" in health["safe_reason"]
     sim.device.responsive = True
     loop.run(duration=1.5)
     assert daemon.link_up and daemon.failures == 0
     assert np.any(sim.device.wheel_goals != 0.0)
-    daemon.shutdown()
-    daemon.telemetry.close()
+    assert json.loads((tmp_path / "health.json").read_text())["state"] == "active"
+    _shutdown(daemon)
     events = [r.payload["event"] for r in read_telemetry(tmp_path / "daemon.mcap") if r.topic == "/mwor/event"]
     assert events[:3] == ["started", "link_lost", "link_restored"] and events[-1] == "stopped"
 
@@ -126,8 +154,8 @@ def test_unplugged_board_is_reported_and_reopened_under_its_stable_name(tmp_path
         traj = TrajectoryConfig(kind="line", duration=30.0, start_delay_s=0.0, speed=0.2)
         daemon = _daemon(clock, sim, traj, tmp_path)
         assert daemon.config.opencr.port == str(tmp_path / "ttyOpenCR")
-        daemon.start()
-        loop = FixedRateLoop(50.0, clock, daemon.step)
+        _start(daemon)
+        loop = _loop(daemon, clock)
         loop.run(duration=1.0)
         assert daemon.link_up and np.any(sim.device.wheel_goals != 0.0)
         sim.unplug()
@@ -137,8 +165,7 @@ def test_unplugged_board_is_reported_and_reopened_under_its_stable_name(tmp_path
         sim.replug()
         loop.run(duration=1.5)
         assert daemon.link_up and np.any(sim.device.wheel_goals != 0.0)
-        daemon.shutdown()
-        daemon.telemetry.close()
+        _shutdown(daemon)
     finally:
         sim.close()
     events = [r.payload["event"] for r in read_telemetry(tmp_path / "daemon.mcap") if r.topic == "/mwor/event"]
@@ -148,8 +175,8 @@ def test_unplugged_board_is_reported_and_reopened_under_its_stable_name(tmp_path
 def test_implausible_state_stops_the_wheels_without_a_crash(lockstep) -> None:
     clock, sim = lockstep
     daemon = _daemon(clock, sim, TrajectoryConfig(kind="line", duration=30.0, start_delay_s=0.0, speed=0.2))
-    daemon.start()
-    loop = FixedRateLoop(50.0, clock, daemon.step)
+    _start(daemon)
+    loop = _loop(daemon, clock)
     loop.run(duration=1.0)
     assert sim.device.read_item("cmd_velocity_linear_x") > 0
     # A NaN orientation that passes the CRC (the board's IMU failed).
@@ -159,7 +186,7 @@ def test_implausible_state_stops_the_wheels_without_a_crash(lockstep) -> None:
     assert sim.device.read_item("cmd_velocity_linear_x") == 0  # stopped, not a wrong command
     loop.run(duration=0.5)  # the next firmware tick refreshed the IMU: tracking goes on
     assert daemon.failures == 0 and daemon.link_up and sim.device.read_item("cmd_velocity_linear_x") > 0
-    daemon.shutdown()
+    _shutdown(daemon)
 
 
 def test_bad_config_is_a_clear_error_naming_key_and_file(tmp_path: Path, capsys) -> None:

@@ -225,3 +225,12 @@ def test_output_config_from_toml_and_extended(tmp_path: Path) -> None:
     assert isinstance(out, OutputConfig)
     assert (out.telemetry, out.health, out.jsonl, out.health_period_s) == (
         tmp_path / "a.mcap", tmp_path / "h.json", tmp_path / "f.jsonl", 2.0)
+
+
+def test_an_unwritable_health_file_is_exit_2_not_a_crash(tmp_path: Path) -> None:
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("a file where the health file's folder should be")
+    cfg = ToyConfig(output=OutputConfig(telemetry=None, health=blocker / "health.json"))
+    toy = Toy(cfg)
+    assert toy.run() == 2
+    assert toy.calls == ["finalize"]  # never configured, never activated

@@ -14,8 +14,8 @@ import serial
 
 from drivers.opencr import control_table as ct
 from sim_backends.opencr.device import HEARTBEAT_TIMEOUT_S, TICK_PERIOD_S, SimulatedOpenCR
-from sim_backends.opencr.pty_link import PtySerialEndpoint
 from sim_backends.plant import ImuSample, Pose2D, WheelStates
+from sim_backends.transport.pty import PtySerialEndpoint
 
 dxl = pytest.importorskip("dynamixel_sdk")
 

@@ -5,48 +5,66 @@ in one READ, estimates the pose from wheel odometry and IMU yaw, runs the PI tra
 the configured reference trajectory, and writes the body velocity in one WRITE; every 100 ms
 it writes the heartbeat. Every command sent and every state read goes to the telemetry log.
 
+Lifecycle (``onboard.runtime.lifecycle``; the health file's ``state`` is one of
+``onboard.runtime.health.HEALTH_STATES``): ``configuring`` (outputs opened, the board waited for
+up to ``opencr.startup_timeout_s`` and identified) → ``inactive`` → ``[realtime]`` applied →
+activation (zero velocity, torque on, first heartbeat) → ``active`` (the control loop at
+``control.rate_hz``) → ``deactivating`` (zero velocity written, a few tries) → ``finalized``, or
+``fault`` on an error. While the link is lost the state is ``safe``.
+
 Safety: the wheels are stopped (zero velocity written) on SIGTERM/SIGINT, on any error in the
 control step, and when the read stream fails; after ``safety.max_consecutive_failures``
-failed reads the link counts as lost, the daemon stops sending heartbeats (so the firmware
-holds the wheels at zero even if a write gets through) and reopens the port every
-``opencr.reconnect_period_s`` until the board answers again, then resumes tracking.
+failed transactions, or at once when the driver reports the link itself gone
+(:class:`drivers.base.LinkLostError`: the port unplugged or hung up), the link counts as lost:
+the daemon goes ``safe``, stops sending heartbeats (so the firmware holds the wheels at zero even
+if a write gets through) and reopens the port every ``opencr.reconnect_period_s`` until the board
+answers again, then resumes tracking (``active``).
 
 Scheduling: ``[realtime]`` (:class:`onboard.runtime.realtime.RealtimeConfig`; default SCHED_FIFO
-priority 50 and locked memory) is applied when ``run`` starts, before any thread of the daemon exists,
-so the control thread and the telemetry writer's thread share it; the status (what was applied, and
-why not the rest) is logged and written to the health file.
+priority 50, locked memory, a 0.5 ms interpreter switch interval) is applied by the lifecycle
+scaffold between configuration and activation, to every thread of the process (the telemetry
+writer's included), before the loop's first tick; the status (what was applied, and why not the
+rest) is logged and written to the health file (``realtime``).
+
+Health file fields (besides those of the scaffold: ``state``, ``realtime``, ``loop``): ``phase``,
+``link`` ("up"/"lost"), ``last_error``, ``tracking_error_m`` (the daemon's own estimate, m),
+``cpu_percent`` (% of one core since activation), ``safe_reason``; at the end also the summary:
+``driver_cycle_p50_ms``/``driver_cycle_p99_ms`` (READ + WRITE, ms), ``state_reads``,
+``commands_sent``, ``link_losses``, ``estimated_rms_error_m``, ``estimated_max_error_m``.
+
+Exit codes: 0 stopped cleanly (SIGTERM/SIGINT, or the mission's end with ``when_done = "exit"``);
+1 an unexpected error (the wheels stopped first); 2 a configuration error (file and key named)
+or a telemetry log that cannot be opened (before the board is touched); 3 the OpenCR unavailable
+at start (absent, silent or not an MWOR table within ``opencr.startup_timeout_s``).
 """
 
 from __future__ import annotations
 
 import contextlib
-import gc
 import math
-import signal
 import time
 from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import FrameType
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
-from core.clock import Clock, WallClock
-from core.logging import get_logger
-from drivers.opencr import OpenCRClient, OpenCRError, OpenCRState
+from core.clock import Clock
+from drivers.base import DriverError, LinkLostError
+from drivers.opencr import DeviceIdentity, OpenCRClient, OpenCRError, OpenCRState
 from onboard.control.mecanum import MecanumGeometry
 from onboard.control.pi_tracking import PITrackingConfig, PITrackingController, TrackingCommand
 from onboard.control.trajectories import Reference, Trajectory, make_trajectory
 from onboard.navigation.odometry import WheelImuOdometry, yaw_from_quaternion
 from onboard.runtime.config import bounded
-from onboard.runtime.daemon import daemon_main
-from onboard.runtime.health import HealthReporter
-from onboard.runtime.loop import FixedRateLoop, LoopTick
-from onboard.runtime.realtime import RealtimeConfig, apply_realtime
-from onboard.runtime.telemetry import TelemetryWriter
+from onboard.runtime.daemon import OutputConfig
+from onboard.runtime.lifecycle import LifecycleDaemon, Phase
+from onboard.runtime.loop import LoopTick
+from onboard.runtime.realtime import RealtimeConfig
 
-log = get_logger("jetbridge.mwor")
+__all__ = ["ControlConfig", "MworConfig", "MworDaemon", "OpenCRLinkConfig", "OutputConfig", "SafetyConfig",
+           "TrajectoryConfig", "main", "run"]
 
 TrajectoryKind = Literal["line", "circle", "figure_eight", "rounded_square"]
 WhenDone = Literal["hold", "stop", "exit"]
@@ -110,15 +128,6 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
-class OutputConfig:
-    """Where the telemetry log (MCAP) and the health file (JSON) go; unset = not written."""
-
-    telemetry: Path | None = None
-    health: Path | None = None
-    health_period_s: float = bounded(1.0, gt=0.0, doc="health line/file period (s)")
-
-
-@dataclass(frozen=True)
 class MworConfig:
     opencr: OpenCRLinkConfig = field(default_factory=OpenCRLinkConfig)
     geometry: MecanumGeometry = field(default_factory=MecanumGeometry)
@@ -129,27 +138,38 @@ class MworConfig:
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
 
-class MworDaemon:
-    """One control step per tick; the caller owns the loop (so tests can run it in sim time)."""
+class MworDaemon(LifecycleDaemon[MworConfig]):
+    """The control process on the one lifecycle (``onboard.runtime.lifecycle``): configure waits for
+    the board and identifies it, activate enables the wheels, each step is one control cycle,
+    deactivate stops the wheels, finalize logs the summary and closes the port.
 
-    def __init__(self, config: MworConfig, client: OpenCRClient, clock: Clock,
-                 telemetry: TelemetryWriter | None = None, health: HealthReporter | None = None) -> None:
-        self.config = config
-        self.client = client
-        self.clock = clock
-        self.telemetry = telemetry
-        self.health = health
+    ``client``: use this OpenCR client instead of one made from ``config.opencr``; ``clock``: the
+    loop's and the driver's clock (default wall time; a ``SimClock`` runs the daemon in simulated
+    time). A test that owns the loop calls the hooks itself (``on_configure``, ``on_activate``,
+    ``step``, ``on_deactivate``, ``on_finalize``).
+    """
+
+    name = "mwor"
+    config_type = MworConfig
+
+    def __init__(self, config: MworConfig, *, client: OpenCRClient | None = None,
+                 clock: Clock | None = None) -> None:
+        super().__init__(config, clock=clock)
+        self.client = client if client is not None else OpenCRClient(
+            config.opencr.port, baudrate=config.opencr.baudrate,
+            response_timeout_s=config.opencr.response_timeout_s,
+            heartbeat_period_s=config.opencr.heartbeat_period_s, clock=self.clock.now)
         self.trajectory = config.trajectory.build()
         self.controller = PITrackingController(
             PITrackingConfig(kp=config.control.kp, ki=config.control.ki,
                              integral_limit=config.control.integral_limit), config.geometry)
         self.odometry = WheelImuOdometry(config.geometry)
+        self.identity: DeviceIdentity | None = None
         self.link_up = True
         self.failures = 0
         self.link_losses = 0
         self.state_reads = 0
         self.commands_sent = 0
-        self.last_error: str | None = None
         self.last_command: TrackingCommand | None = None
         self._t_start: float | None = None
         self._reference = Reference(np.zeros(3), np.zeros(3))
@@ -163,20 +183,60 @@ class MworDaemon:
         self._cpu0 = time.process_time()
         self._wall0 = time.monotonic()
 
-    # --- the control step -----------------------------------------------------------------
+    # --- lifecycle hooks ---------------------------------------------------------------------
+    def loop_rate_hz(self) -> float:
+        """The control rate (Hz)."""
+        return self.config.control.rate_hz
+
+    def on_configure(self) -> None:
+        """Wait for the board (up to ``opencr.startup_timeout_s``, or until a stop is requested)
+        and identify it; an OpenCRError when it does not answer in time (exit code 3)."""
+        deadline = self.clock.now() + self.config.opencr.startup_timeout_s
+        while True:
+            try:
+                self.client.open()
+                identity = self.client.identify()
+                break
+            except OpenCRError as exc:
+                if self.clock.now() >= deadline:
+                    raise
+                if self.stop_requested:
+                    self.log.info("stop requested while waiting for the OpenCR")
+                    return
+                self.log.info("waiting for the OpenCR", extra={"port": self.config.opencr.port, "error": str(exc)})
+                self.client.close()
+                self.clock.sleep(0.2)
+        self.identity = identity
+        # np.percentile imports numpy.ma on its first call (20–40 ms here): paid now, not in the loop's
+        # first health publication (the loop statistics' percentiles), where it overran a period.
+        np.percentile(np.zeros(1), 50.0)
+        self.log.info("OpenCR identified", extra={"model_number": identity.model_number,
+                                                  "model_information": identity.model_information,
+                                                  "firmware_version": identity.firmware_version})
+
+    def on_activate(self) -> None:
+        """Command zero velocity, enable torque, send the first heartbeat."""
+        self.client.set_body_velocity(0.0, 0.0, 0.0)
+        self.client.set_torque(True)
+        self.client.send_heartbeat(self.clock.now())
+        self._cpu0, self._wall0 = time.process_time(), time.monotonic()  # CPU use counts from here
+        if self.telemetry is not None:
+            identity = asdict(self.identity) if self.identity is not None else {}
+            self.telemetry.log("/mwor/event", {"event": "started", **identity})
+        self.log.info("tracking", extra={"trajectory": self.config.trajectory.kind,
+                                         "rate_hz": self.config.control.rate_hz})
+
     def step(self, tick: LoopTick | None = None) -> bool:
         """One control cycle; returns False when the mission asks the daemon to exit."""
         now = self.clock.now()
         if not self.link_up:
             self._try_reconnect(now)
-            self._publish_health(now)
             return True
         io_start = time.perf_counter()
         try:
             state = self.client.read_state()
         except OpenCRError as exc:
             self._read_failed(now, exc)
-            self._publish_health(now)
             return True
         io_read = time.perf_counter() - io_start
         self.failures = 0
@@ -190,7 +250,6 @@ class MworDaemon:
             keep_going, command = self._command(now, pose)
         except ValueError as exc:
             self._read_failed(now, exc)
-            self._publish_health(now)
             return True
         io_start = time.perf_counter()
         beat: int | None = None
@@ -203,9 +262,61 @@ class MworDaemon:
             self._read_failed(now, exc)
         self.last_command = command
         self._log(now, state, pose, command, beat)
-        self._publish_health(now)
         return keep_going
 
+    def on_deactivate(self) -> None:
+        """Stop the wheels (three tries; a link already gone leaves them to the heartbeat rule)."""
+        for _ in range(3):
+            try:
+                self.client.stop()
+                break
+            except OpenCRError as exc:
+                self.last_error = f"{type(exc).__name__}: {exc}"
+
+    def on_finalize(self) -> None:
+        """Log the final figures (also to the health file) and close the port."""
+        try:
+            summary = self.summary()
+            self.log.info("mwor stopped", extra=summary)
+            if self.telemetry is not None:
+                self.telemetry.log("/mwor/event", {"event": "stopped", **summary})
+            self.health.update(**summary)
+        finally:
+            self.client.close()
+
+    def health_fields(self) -> dict[str, Any]:
+        """Phase, link, last error, the daemon's tracking error estimate (m) and its CPU use (%)."""
+        t = None if self._t_start is None else self.clock.now() - self._t_start
+        if self.identity is None:
+            phase = "waiting for the OpenCR"
+        elif t is None or t < 0.0:
+            phase = "holding the start"
+        elif t <= self.config.trajectory.duration:
+            phase = f"tracking {self.config.trajectory.kind} {t:.1f}/{self.config.trajectory.duration:g} s"
+        else:
+            phase = f"done ({self.config.safety.when_done})"
+        return {
+            "phase": phase,
+            "link": "up" if self.link_up else "lost",
+            "last_error": self.last_error,
+            "tracking_error_m": None if self.last_command is None else float(np.hypot(*self.last_command.error[:2])),
+            "cpu_percent": self.cpu_percent(),
+        }
+
+    def on_error(self, exc: Exception, phase: Phase) -> int:
+        """3 for the OpenCR unavailable (a driver error out of a hook), 2 for outputs that cannot
+        be written, 1 for anything else (logged with its traceback)."""
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        if isinstance(exc, DriverError):
+            self.log.error("OpenCR unavailable", extra={"error": self.last_error, "phase": phase})
+            return 3
+        if isinstance(exc, OSError) and phase == "configure":  # the scaffold opens the outputs first
+            self.log.error("cannot write the daemon's outputs", extra={"error": self.last_error})
+            return 2
+        self.log.exception("control step failed; stopping the wheels", extra={"phase": phase})
+        return 1
+
+    # --- the control law ---------------------------------------------------------------------
     def _command(self, now: float, pose: np.ndarray) -> tuple[bool, TrackingCommand]:
         """The command for this tick; the reference it tracked is kept in ``self._reference``."""
         assert self._t_start is not None
@@ -232,19 +343,23 @@ class MworDaemon:
 
     # --- link loss and recovery ------------------------------------------------------------
     def _read_failed(self, now: float, exc: Exception) -> None:
-        """A transaction failed or the state read was unusable: stop the wheels, count it."""
+        """A transaction failed or the state read was unusable: stop the wheels, count it; the link
+        is lost after ``safety.max_consecutive_failures`` of them, or at once when the driver says
+        the link itself is gone (LinkLostError)."""
         self.failures += 1
         self.last_error = f"{type(exc).__name__}: {exc}"
-        log.warning("OpenCR transaction failed", extra={"error": self.last_error, "consecutive": self.failures})
+        self.log.warning("OpenCR transaction failed", extra={"error": self.last_error, "consecutive": self.failures})
         self._best_effort_stop()
-        if self.failures >= self.config.safety.max_consecutive_failures and self.link_up:
+        gone = isinstance(exc, LinkLostError)
+        if (gone or self.failures >= self.config.safety.max_consecutive_failures) and self.link_up:
             self.link_up = False
             self.link_losses += 1
             self._last_reconnect = now
-            log.error("OpenCR link lost; wheels commanded to stop, heartbeat withheld, reconnecting",
-                      extra={"error": self.last_error, "port": self.config.opencr.port})
+            self.log.error("OpenCR link lost; wheels commanded to stop, heartbeat withheld, reconnecting",
+                           extra={"error": self.last_error, "port": self.config.opencr.port})
             if self.telemetry is not None:
                 self.telemetry.log("/mwor/event", {"event": "link_lost", "error": self.last_error})
+            self.set_safe(f"OpenCR link lost ({self.last_error})")
 
     def _try_reconnect(self, now: float) -> None:
         if now - self._last_reconnect < self.config.opencr.reconnect_period_s:
@@ -256,16 +371,17 @@ class MworDaemon:
             self.client.set_torque(True)
         except OpenCRError as exc:
             self.last_error = f"{type(exc).__name__}: {exc}"
-            log.info("OpenCR not back yet", extra={"error": self.last_error})
+            self.log.info("OpenCR not back yet", extra={"error": self.last_error})
             return
         self.link_up = True
         self.failures = 0
         self.odometry.resync(self._outage_wheel_bound(now))
         self.controller.reset()
         self._last_step = None
-        log.info("OpenCR link restored; tracking resumes", extra={"port": self.config.opencr.port})
+        self.log.info("OpenCR link restored; tracking resumes", extra={"port": self.config.opencr.port})
         if self.telemetry is not None:
             self.telemetry.log("/mwor/event", {"event": "link_restored"})
+        self.set_active()
 
     def _outage_wheel_bound(self, now: float) -> float:
         """Most a wheel can have turned (rad) since the last good reading: the board drives the
@@ -279,55 +395,15 @@ class MworDaemon:
         with contextlib.suppress(OpenCRError):
             self.client.stop()
 
-    # --- start and stop ----------------------------------------------------------------------
-    def start(self) -> None:
-        """Wait for the board (bounded), identify it, enable torque, command zero velocity."""
-        deadline = self.clock.now() + self.config.opencr.startup_timeout_s
-        while True:
-            try:
-                self.client.open()
-                identity = self.client.identify()
-                break
-            except OpenCRError as exc:
-                if self.clock.now() >= deadline:
-                    raise
-                log.info("waiting for the OpenCR", extra={"port": self.config.opencr.port, "error": str(exc)})
-                self.client.close()
-                self.clock.sleep(0.2)
-        log.info("OpenCR identified", extra={"model_number": identity.model_number,
-                                             "model_information": identity.model_information,
-                                             "firmware_version": identity.firmware_version})
-        self.client.set_body_velocity(0.0, 0.0, 0.0)
-        self.client.set_torque(True)
-        self.client.send_heartbeat(self.clock.now())
-        self._cpu0, self._wall0 = time.process_time(), time.monotonic()  # CPU use counts from here
-        if self.telemetry is not None:
-            self.telemetry.log("/mwor/event", {"event": "started", **asdict(identity)})
-
-    def shutdown(self) -> None:
-        """Stop the wheels (a few tries), log the final figures and close the outputs."""
-        for _ in range(3):
-            try:
-                self.client.stop()
-                break
-            except OpenCRError as exc:
-                self.last_error = str(exc)
-        summary = self.summary()
-        log.info("mwor stopped", extra=summary)
-        if self.telemetry is not None:
-            self.telemetry.log("/mwor/event", {"event": "stopped", **summary})
-        if self.health is not None:
-            self.health.update(state="finalized", **summary)
-            self.health.maybe_publish(force=True)
-        self.client.close()
-
     # --- reporting ---------------------------------------------------------------------------
     def cpu_percent(self) -> float | None:
-        """Process CPU time / wall time since the board was identified (%); None in the first second."""
+        """Process CPU time / wall time since activation (%); None in the first second."""
         wall = time.monotonic() - self._wall0
         return round(100.0 * (time.process_time() - self._cpu0) / wall, 2) if wall >= 1.0 else None
 
     def summary(self) -> dict[str, float | int | str | None]:
+        """The run's figures: driver cycle percentiles (ms), counters, the daemon's own tracking
+        error (m), CPU use (%) and the last error."""
         rms = math.sqrt(self._errors_sq_sum / self._errors_n) if self._errors_n else None
         io_ms = np.percentile(np.array(self._io_times), [50, 99]) * 1e3 if self._io_times else [None, None]
         return {
@@ -371,86 +447,13 @@ class MworDaemon:
             "heartbeat": heartbeat,
         }, t=wall)
 
-    def _publish_health(self, now: float) -> None:
-        if self.health is None:
-            return
-        t = None if self._t_start is None else now - self._t_start
-        if t is None or t < 0.0:
-            phase = "holding the start"
-        elif t <= self.config.trajectory.duration:
-            phase = f"tracking {self.config.trajectory.kind} {t:.1f}/{self.config.trajectory.duration:g} s"
-        else:
-            phase = f"done ({self.config.safety.when_done})"
-        self.health.update(
-            state="active" if self.link_up else "fault",
-            phase=phase,
-            link="up" if self.link_up else "lost",
-            last_error=self.last_error,
-            tracking_error_m=None if self.last_command is None else float(np.hypot(*self.last_command.error[:2])),
-            cpu_percent=self.cpu_percent(),
-        )
-        line = self.health.maybe_publish()
-        if line:
-            log.info(line)
-
 
 def run(config: MworConfig, clock: Clock | None = None) -> int:
-    """Run the daemon until SIGINT/SIGTERM (or the mission's end with ``when_done = "exit"``)."""
-    clock = clock or WallClock()
-    # Before any thread of ours starts, so every one (the telemetry writer's included) inherits it: a
-    # thread of the default policy holding the GIL while the load preempts it would stall the loop.
-    realtime = apply_realtime(config.realtime)
-    log.info("real-time scheduling", extra={"realtime": realtime.as_dict()})
-    try:
-        for path in (config.output.telemetry, config.output.health):
-            if path is not None:
-                path.parent.mkdir(parents=True, exist_ok=True)
-        telemetry = TelemetryWriter(config.output.telemetry) if config.output.telemetry else None
-    except OSError as exc:
-        log.error("cannot write the daemon's outputs", extra={"error": str(exc)})
-        return 2
-    health = HealthReporter(config.output.health, period=config.output.health_period_s, clock=clock)
-    client = OpenCRClient(config.opencr.port, baudrate=config.opencr.baudrate,
-                          response_timeout_s=config.opencr.response_timeout_s,
-                          heartbeat_period_s=config.opencr.heartbeat_period_s, clock=clock.now)
-    daemon = MworDaemon(config, client, clock, telemetry, health)
-    loop = FixedRateLoop(config.control.rate_hz, clock, daemon.step, name="mwor-control")
-
-    def _on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("signal received; stopping", extra={"signal": signal.Signals(signum).name})
-        loop.stop()
-
-    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    code = 0
-    try:
-        health.update(state="configuring")
-        health.maybe_publish(force=True)
-        daemon.start()
-        health.update(realtime=realtime.summary())
-        # Start-up's objects (modules, config, driver) to the permanent generation: a collection in the
-        # loop then walks only what the loop made (about 10 µs, not the 10 ms of a full one here).
-        gc.collect()
-        gc.freeze()
-        log.info("tracking", extra={"trajectory": config.trajectory.kind, "rate_hz": config.control.rate_hz})
-        stats = loop.run()
-        log.info("control loop statistics", extra={"loop": stats.summary()})
-        if telemetry is not None:
-            telemetry.log("/mwor/loop", stats.summary())
-    except OpenCRError as exc:
-        log.error("OpenCR unavailable", extra={"error": f"{type(exc).__name__}: {exc}"})
-        code = 3
-    except Exception:
-        log.exception("control step failed; stopping the wheels")
-        code = 1
-    finally:
-        daemon.shutdown()
-        if telemetry is not None:
-            telemetry.close()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    return code
+    """Run the daemon until SIGINT/SIGTERM (or the mission's end with ``when_done = "exit"``); the
+    exit codes of the module docstring."""
+    return MworDaemon(config, clock=clock).run()
 
 
 def main(config_path: str | Path, *, log_format: str = "json", log_level: str = "INFO") -> int:
     """Entry point of ``jetbridge daemon mwor --config FILE``."""
-    return daemon_main(config_path, MworConfig, run, "jetbridge.mwor", log_format=log_format, log_level=log_level)
+    return MworDaemon.main(config_path, log_format=log_format, log_level=log_level)

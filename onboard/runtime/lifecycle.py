@@ -16,9 +16,10 @@ is the one scaffold that drives them and writes each transition to the health fi
   applied between configure and activate to every thread of the process (threads started in
   ``on_configure``, readers and the telemetry flusher, included; threads started later inherit
   it); the achieved :class:`RealtimeStatus` goes to the log and the health file (``realtime``);
-* ``on_activate``: start driving (enable the motors, arm, start the readers); after it, every
-  object made so far goes to the collector's permanent generation (``gc.freeze``), so a full
-  collection never walks the start-up's modules and configuration and stalls a period;
+* ``on_activate``: start driving (enable the motors, arm, start the readers); after it, the
+  first-call costs of what every step uses are paid (numpy's percentile imports ``numpy.ma``, 20–40
+  ms) and every object made so far goes to the collector's permanent generation (``gc.freeze``), so
+  a full collection never walks the start-up's modules and configuration and stalls a period;
 * ``step``: one period of work; ``set_safe(reason)`` marks the daemon "safe" (it keeps stepping
   and holds the robot safe), ``set_active()`` back;
 * ``on_deactivate``: bring the robot to rest (runs whenever activation was attempted, also after
@@ -41,6 +42,8 @@ from pathlib import Path
 from types import FrameType
 from typing import Any, ClassVar, Generic, Literal, TypeVar
 
+import numpy as np
+
 from core.clock import Clock, WallClock
 from core.logging import get_logger
 from onboard.runtime.daemon import OutputConfig, daemon_main
@@ -53,6 +56,12 @@ __all__ = ["LifecycleDaemon", "LifecycleError", "OutputConfig", "Phase"]
 
 ConfigT = TypeVar("ConfigT")
 Phase = Literal["configure", "activate", "active", "deactivate", "finalize"]
+
+
+def _warm_up() -> None:
+    """Pay the first-call costs the loop would otherwise pay in a period: numpy's percentile (the
+    loop statistics of every health publication) imports ``numpy.ma`` on first use, 20–40 ms."""
+    np.percentile(np.zeros(4), [50.0, 95.0, 99.0])
 
 
 class LifecycleError(Exception):
@@ -171,8 +180,8 @@ class LifecycleDaemon(Generic[ConfigT]):
             out = self.output_config()
             self.health = HealthReporter(out.health if out else None,
                                          period=out.health_period_s if out else 1.0, clock=self.clock)
-            self._transition("configuring")
             try:
+                self._transition("configuring")
                 self.telemetry = self._open_outputs(out)
                 self.on_configure()
                 self._transition("inactive")
@@ -180,6 +189,7 @@ class LifecycleDaemon(Generic[ConfigT]):
                     phase, activated = "activate", True
                     self._apply_realtime()
                     self.on_activate()
+                    _warm_up()
                     gc.collect()
                     gc.freeze()
                     self._transition("active")
@@ -294,6 +304,8 @@ class LifecycleDaemon(Generic[ConfigT]):
         try:
             self._set_state(final, **({"last_error": self.last_error} if self.last_error else {}))
             self.publish_health(force=True)
+        except OSError as exc:  # the health file cannot be written: the exit code already says why
+            self.log.error(f"cannot publish the final health: {exc}", extra={"error": str(exc)})
         finally:
             if self.telemetry is not None:
                 self.telemetry.close()

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 
 import can
 
-from sim_backends.opencr.pty_link import PtySerialEndpoint
+from sim_backends.transport.pty import PtySerialEndpoint
 
 BITRATES = {0: 10_000, 1: 20_000, 2: 50_000, 3: 100_000, 4: 125_000, 5: 250_000, 6: 500_000, 7: 800_000,
             8: 1_000_000}

@@ -115,7 +115,7 @@ class SimulatedOpenCR:
     """OpenCR firmware model: Protocol 2.0 memory image plus the 20 ms control tick.
 
     Not thread-safe: the caller serialises :meth:`handle_bytes` and :meth:`tick` (e.g. with
-    :attr:`PtySerialEndpoint.lock <sim_backends.opencr.pty_link.PtySerialEndpoint.lock>`).
+    :attr:`PtySerialEndpoint.lock <sim_backends.transport.pty.PtySerialEndpoint.lock>`).
     """
 
     def __init__(

@@ -1,12 +1,15 @@
-"""A pseudo-terminal that looks like the OpenCR's USB serial port to an unmodified host.
+"""A pseudo-terminal that looks like a serial device's port to an unmodified host.
 
-The host opens :attr:`PtySerialEndpoint.path` as a serial port (pyserial / dynamixel-sdk at
-1,000,000 baud; the pty ignores the baud rate). A daemon thread blocks in ``poll()`` on the
-master side (no busy waiting, stopped through a pipe), hands each chunk of received bytes to
-the device callback under :attr:`PtySerialEndpoint.lock`, and writes the answer back.
+The host opens :attr:`PtySerialEndpoint.path` as its serial port, as it would a USB serial
+device (``/dev/ttyACM0``): dynamixel-sdk at 1,000,000 baud for the simulated OpenCR, python-can's
+``slcan`` interface at 115200 baud for the simulated USB-CAN adapter; the pty ignores the baud
+rate and has no modem lines (DTR/RTS calls fail with ENOTTY). A daemon thread blocks in
+``poll()`` on the master side (no busy waiting, stopped through a pipe), hands each chunk of
+received bytes to the device callback under :attr:`PtySerialEndpoint.lock`, and writes the
+answer back; a device that speaks unprompted uses :meth:`PtySerialEndpoint.send`.
 
 The endpoint keeps its own descriptor of the slave open, so the master never reads EIO when a
-host closes the port and opens it again.
+host closes the port and opens it again. Nothing here knows a protocol: the device callback does.
 """
 
 from __future__ import annotations
