@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import inspect
 import os
+import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from types import ModuleType
@@ -53,7 +54,46 @@ def _opencr() -> Contract:
     return Contract("opencr", opencr_errors, PortLostError, make, lambda c: c.read_state(), _pty)  # type: ignore[attr-defined]
 
 
-CONTRACTS = [_opencr()]
+def _udp_port() -> Iterator[str]:
+    """A MAVLink UDP endpoint on loopback that opens, with no autopilot behind it."""
+    from hil.process import free_udp_port
+
+    yield f"udpin:127.0.0.1:{free_udp_port()}"
+
+
+def _mavlink() -> Contract:
+    import drivers.mavlink  # noqa: F401  (MAVLink 2 before pymavlink)
+    from drivers.mavlink import errors as mavlink_errors
+    from drivers.mavlink.client import MavlinkClient, MavlinkConfig
+
+    def make(endpoint: str | None) -> DriverClient:
+        return MavlinkClient(MavlinkConfig(connection=endpoint or "/dev/jetbridge-no-such-tty,57600",
+                                           command_timeout_s=0.05, command_retries=1))
+
+    return Contract("mavlink", mavlink_errors, mavlink_errors.ConnectionLostError, make,
+                    lambda c: c.arm(), _udp_port)  # type: ignore[attr-defined]
+
+
+def _virtual_can() -> Iterator[str]:
+    """A python-can virtual channel of its own: a bus that opens, with no controller on it."""
+    yield f"contract-{uuid.uuid4().hex}"
+
+
+def _canmotor() -> Contract:
+    from drivers.canmotor import errors as canmotor_errors
+    from drivers.canmotor.client import CanMotorClient
+    from drivers.canmotor.config import AxisConfig, CanBusConfig, axes_for
+
+    def make(endpoint: str | None) -> DriverClient:
+        bus = (CanBusConfig("virtual", endpoint) if endpoint is not None
+               else CanBusConfig("slcan", "/dev/jetbridge-no-such-adapter", sleep_after_open=0.0))
+        return CanMotorClient(bus, axes_for([0, 1], AxisConfig(node_id=0, request_timeout_s=0.05)))
+
+    return Contract("canmotor", canmotor_errors, canmotor_errors.BusLostError, make,
+                    lambda c: c.request(0, "Get_Error"), _virtual_can)  # type: ignore[attr-defined]
+
+
+CONTRACTS = [_opencr(), _mavlink(), _canmotor()]
 
 
 @pytest.fixture(params=CONTRACTS, ids=lambda c: c.name)

@@ -17,6 +17,7 @@ from hil.process import free_udp_port
 from onboard.control.quad_commands import QuadCommandConfig
 from onboard.daemons.quad import FlightConfig, LinkConfig, OutputConfig, QuadConfig, QuadMission, run
 from onboard.runtime.config import ConfigError, config_from_dict
+from onboard.runtime.telemetry import read_telemetry
 from sim_backends.quad import AutopilotConfig, PointMassVehicle, SimulatedAutopilot
 
 
@@ -133,6 +134,9 @@ def test_a_lost_link_in_flight_ends_the_mission_landed_exit_5(autopilot, tmp_pat
     assert safe, [(r.command, r.params[0]) for r in pilot.command_log]
     health = json.loads((tmp_path / "health.json").read_text())
     assert health["state"] == "finalized" and health["realtime"]["policy"] in ("fifo", "other")
+    assert health["control_lost"] and health["phase"] == "landed"
+    states = [r.payload["state"] for r in read_telemetry(tmp_path / "quad.mcap") if r.topic == "/quad/lifecycle"]
+    assert states == ["inactive", "active", "safe", "deactivating", "finalized"]  # safe while control was lost
 
 
 def test_takeoff_that_never_reaches_its_height_exits_7_landed(autopilot, tmp_path: Path) -> None:

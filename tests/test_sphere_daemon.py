@@ -343,8 +343,9 @@ def lockstep(*, fan: bool = False, start: tuple[float, float] = (0.0, 0.0), head
 
 
 def _run(daemon: SphereDaemon, clock: SimClock, seconds: float) -> FixedRateLoop:
-    loop = FixedRateLoop(daemon.config.control.rate_hz, clock, daemon.step)
-    daemon.loop_stats = loop.stats
+    """The control loop as the lifecycle runs it, for ``seconds`` of sim time (the caller owns it)."""
+    loop = FixedRateLoop(daemon.config.control.rate_hz, clock, daemon.control_step)
+    daemon.loop = loop
     loop.run(seconds)
     return loop
 

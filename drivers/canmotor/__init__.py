@@ -1,10 +1,12 @@
 """CAN motor controllers of the spherical robot: ODrive CANSimple, firmware 0.6 layout.
 
 The protocol is data: ``odrive_cansimple_0_6.dbc`` (the project's own DBC, messages defined
-for node 0; the codec adds ``node_id << 5``), loaded with cantools by :mod:`.protocol`.
+for node 0; the codec adds ``node_id << 5``), loaded with cantools by :mod:`.protocol`. The host
+client (:mod:`.client`) follows the driver contract of :mod:`drivers.base`; its errors
+(:mod:`.errors`) derive from ``DriverError``, a lost bus or axis from ``LinkLostError``.
 """
 
-from drivers.canmotor.errors import CanMotorError, ProtocolError
+from drivers.canmotor.errors import AxisLostError, BusLostError, CanMotorError, ProtocolError
 from drivers.canmotor.protocol import (
     AxisError,
     AxisState,
@@ -23,7 +25,9 @@ from drivers.canmotor.protocol import (
 
 __all__ = [
     "AxisError",
+    "AxisLostError",
     "AxisState",
+    "BusLostError",
     "CanMotorError",
     "ControlMode",
     "DecodedFrame",

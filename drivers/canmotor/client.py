@@ -11,9 +11,17 @@ API
 :class:`CanMotorClient` owns one bus and drives the axes (nodes) configured by
 :class:`~drivers.canmotor.config.AxisConfig`:
 
-* ``CanMotorClient.from_endpoint({"can": {...}, "nodes": [0, 1]}, axis=AxisConfig(...))`` or
-  ``CanMotorClient.open(CanBusConfig(...), axes)``, or ``CanMotorClient(bus, axes)`` on a bus
-  already open. A context manager: ``close()`` on exit.
+* The driver contract (:mod:`drivers.base`): ``CanMotorClient(CanBusConfig(...), axes)`` is a
+  client not yet open; ``open()`` opens the bus, starts the threads and returns the client
+  (:class:`BusOpenError`, a ``LinkLostError``, when the bus cannot be opened; a no-op when open),
+  ``close()`` (idempotent), ``is_open``, and the context manager (``with client:`` opens and always
+  closes). ``CanMotorClient(bus, axes)`` on a python-can bus already open is open at once;
+  ``CanMotorClient.from_endpoint({"can": {...}, "nodes": [0, 1]}, axis=AxisConfig(...))`` returns a
+  client already open. An operation on a client that is not open raises :class:`ClientClosedError`.
+* Errors (:mod:`drivers.canmotor.errors`): every one a :class:`CanMotorError`, itself a
+  ``drivers.base.DriverError``; the bus lost (it cannot be opened, a send fails:
+  :class:`BusLostError`) and an axis silent past its heartbeat timeout (:class:`AxisLostError`,
+  from ``LinkHealth.check()``) are ``drivers.base.LinkLostError``.
 * Receiving: one listener decodes every frame. Heartbeat, Get_Encoder_Estimates, Get_Error and
   every other Get_* answer of a configured node are cached with their receive time (the
   client's clock, s). Frames of other nodes, host commands seen on the bus, RTR requests (all
@@ -48,10 +56,10 @@ API
   ``close_timeout_s``; then the stream, the notifier and the bus stop).
 * Health: ``status(node)`` (:class:`AxisStatus`: heartbeat and encoder with ages, Get_Error,
   whether it is armed, lost, dropped out and why), ``health()`` (:class:`LinkHealth`:
-  ``safe`` and the problems), ``is_safe_to_stream()``. An axis whose heartbeat is older than
-  ``heartbeat_lost_periods`` periods is lost; an axis that leaves CLOSED_LOOP_CONTROL by
-  itself (watchdog, fault) is reported with its decoded errors, is no longer streamed and
-  its setpoint is reset to 0 (bring it up again to resume).
+  ``safe`` and the problems; ``check()`` raises them), ``is_safe_to_stream()``. An axis whose
+  heartbeat is older than ``heartbeat_lost_periods`` periods is lost; an axis that leaves
+  CLOSED_LOOP_CONTROL by itself (watchdog, fault) is reported with its decoded errors, is no
+  longer streamed and its setpoint is reset to 0 (bring it up again to resume).
 * ``counters()``: frames sent and received per message name, rejected, unexpected, bus errors.
 
 Units: rev, rev/s, A, Nm, s.
@@ -69,14 +77,27 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Any
+from typing import Any, Self
 
 import can
 
 from core.clock import Clock, WallClock
+from drivers.base import DriverClient
 from drivers.canmotor import protocol
 from drivers.canmotor.config import AxisConfig, CanBusConfig, CanEndpoint, axes_for
-from drivers.canmotor.errors import CanMotorError, ProtocolError
+from drivers.canmotor.errors import (
+    AxisLostError,
+    BringUpError,
+    BusLostError,
+    BusOpenError,
+    BusSendError,
+    CanMotorError,
+    ClientClosedError,
+    NodeNotFoundError,
+    ProtocolError,
+    RequestTimeoutError,
+    StateNotConfirmedError,
+)
 from drivers.canmotor.protocol import (
     AxisState,
     ControlMode,
@@ -94,31 +115,6 @@ _WAIT_SLICE_S = 0.05
 #: Pause (s) after a receive error, so that a dead bus does not spin the notifier thread.
 _ERROR_BACKOFF_S = 0.01
 _PHASE_OFF, _PHASE_ARMING, _PHASE_ARMED, _PHASE_DROPPED = "off", "arming", "armed", "dropped"
-
-
-# ------------------------------------------------------------------------------------ errors
-class BusOpenError(CanMotorError):
-    """The python-can interface or channel could not be opened."""
-
-
-class BusSendError(CanMotorError):
-    """A frame could not be sent on the bus."""
-
-
-class NodeNotFoundError(CanMotorError):
-    """No heartbeat from a node within the bring-up timeout."""
-
-
-class BringUpError(CanMotorError):
-    """An axis could not be brought up (errors that do not clear, closed loop not confirmed)."""
-
-
-class RequestTimeoutError(CanMotorError):
-    """No answer to an RTR request within its timeout."""
-
-
-class StateNotConfirmedError(CanMotorError):
-    """A requested axis state was not confirmed by a later heartbeat within its timeout."""
 
 
 def open_bus(config: CanBusConfig) -> can.BusABC:
@@ -250,6 +246,17 @@ class LinkHealth:
     problems: tuple[str, ...]
     axes: Mapping[int, AxisStatus]
 
+    def check(self) -> None:
+        """Raise when not safe: :class:`AxisLostError` (a ``LinkLostError``) when an axis is silent
+        (no heartbeat yet, or none within its timeout), else CanMotorError; the message names every
+        problem."""
+        if self.safe:
+            return
+        message = "; ".join(self.problems)
+        if any(s.lost for s in self.axes.values()):
+            raise AxisLostError(message)
+        raise CanMotorError(message)
+
 
 @dataclass(frozen=True, slots=True)
 class BringUpReport:
@@ -350,20 +357,21 @@ def _finite(name: str, value: float) -> float:
 
 
 # ---------------------------------------------------------------------------------- client
-class CanMotorClient:
+class CanMotorClient(DriverClient):
     """Host side of the CAN motor controllers on one bus (see the module docstring).
 
-    ``bus``: an open python-can bus (``owns_bus``: ``close()`` shuts it down); ``axes``: one
-    AxisConfig per node; ``clock``: time source (s) of receive stamps, ages, stream periods and
-    timeouts (default WallClock); ``background``: stream thread and Notifier (True) or lock step
-    (False); ``close_timeout_s``: how long ``close()`` waits for the axes to confirm IDLE;
-    ``log_interval_s``: least time (s) between two log records of the same kind of bad frame.
-    Thread-safe.
+    ``bus``: the bus to open (a :class:`CanBusConfig`: the client is open after ``open()``, and owns
+    the bus it opens), or a python-can bus already open (the client is open at once; ``owns_bus``:
+    ``close()`` shuts it down); ``axes``: one AxisConfig per node; ``clock``: time source (s) of
+    receive stamps, ages, stream periods and timeouts (default WallClock); ``background``: stream
+    thread and Notifier (True) or lock step (False); ``close_timeout_s``: how long ``close()`` waits
+    for the axes to confirm IDLE; ``log_interval_s``: least time (s) between two log records of the
+    same kind of bad frame. Thread-safe.
     """
 
     def __init__(
         self,
-        bus: can.BusABC,
+        bus: can.BusABC | CanBusConfig,
         axes: Sequence[AxisConfig],
         *,
         clock: Clock | None = None,
@@ -378,17 +386,25 @@ class CanMotorClient:
             raise ValueError(f"need at least one axis and distinct node ids, got {nodes}")
         if not (math.isfinite(close_timeout_s) and close_timeout_s >= 0):
             raise ValueError(f"close_timeout_s must be finite and >= 0, got {close_timeout_s!r}")
-        self.bus = bus
-        self.description = description or str(getattr(bus, "channel_info", "CAN bus"))
+        self._bus_config = bus if isinstance(bus, CanBusConfig) else None
+        self._bus: can.BusABC | None = None if isinstance(bus, CanBusConfig) else bus
+        if description:
+            self.description = description
+        elif isinstance(bus, CanBusConfig):
+            self.description = bus.describe()
+        else:
+            self.description = str(getattr(bus, "channel_info", "CAN bus"))
         self._clock: Clock = clock if clock is not None else WallClock()
         self._background = background
-        self._owns_bus = owns_bus
+        self._owns_bus = owns_bus or self._bus_config is not None
         self._close_timeout_s = close_timeout_s
+        self._axis_configs = tuple(axes)
         self._axes: dict[int, _Axis] = {a.node_id: _Axis(a) for a in axes}
         self._tick_s = min(a.stream_period_s for a in axes)
         self._lock = threading.RLock()
         self._cond = threading.Condition(self._lock)
         self._send_lock = threading.Lock()
+        self._open_lock = threading.Lock()
         self._rx_seq = 0
         self._sent: Counter[str] = Counter()
         self._received: Counter[str] = Counter()
@@ -398,27 +414,60 @@ class CanMotorClient:
         self._last_rejection = ""
         self._ratelog = _RateLimitedLog(log_interval_s)
         self._stream_enabled = True
-        self._closed = False
+        self._closed = True
         self._listener = _FrameListener(self)
         self._notifier: can.Notifier | None = None
         self._stream_stop = threading.Event()
         self._stream_thread: threading.Thread | None = None
-        if background:
+        if self._bus is not None:
+            self._start(self._bus)
+
+    # ------------------------------------------------------------------------- the contract
+    def open(self) -> Self:
+        """Open the configured bus and start receiving (and streaming, in background mode); a no-op
+        when open. BusOpenError (a LinkLostError) when the bus cannot be opened; ClientClosedError
+        for a client made on a bus that ``close()`` shut down (make a new one)."""
+        with self._open_lock:
+            if not self._closed:
+                return self
+            if self._bus_config is None:
+                raise ClientClosedError(f"client on {self.description} is closed; it was made on an open bus, "
+                                        "which cannot be opened again: make a new client")
+            bus = open_bus(self._bus_config)
+            try:
+                with self._lock:
+                    self._axes = {a.node_id: _Axis(a) for a in self._axis_configs}  # a new link: nothing known
+                    self._stream_enabled = True
+                self._start(bus)
+            except BaseException:
+                with contextlib.suppress(can.CanError, OSError):
+                    bus.shutdown()
+                raise
+        return self
+
+    def _start(self, bus: can.BusABC) -> None:
+        """Take ``bus`` as the open link; background mode: start the Notifier and the stream thread."""
+        self._bus = bus
+        self._stream_stop = threading.Event()
+        if self._background:
             self._notifier = can.Notifier(bus, [self._listener], timeout=0.05)
             self._stream_thread = threading.Thread(target=self._stream_loop, name="canmotor-stream", daemon=True)
             self._stream_thread.start()
+        self._closed = False
+
+    @property
+    def is_open(self) -> bool:
+        """True between opening (``open()``, or made on an open bus) and ``close()``."""
+        return not self._closed
+
+    @property
+    def bus(self) -> can.BusABC:
+        """The python-can bus (ClientClosedError before the client was first opened)."""
+        if self._bus is None:
+            raise ClientClosedError(f"client on {self.description} is not open")
+        return self._bus
 
     # ------------------------------------------------------------------------- construction
-    @classmethod
-    def open(cls, bus_config: CanBusConfig, axes: Sequence[AxisConfig], **kwargs: Any) -> CanMotorClient:
-        """Open ``bus_config`` (BusOpenError when it cannot be) and drive ``axes`` on it."""
-        bus = open_bus(bus_config)
-        try:
-            return cls(bus, axes, owns_bus=True, description=bus_config.describe(), **kwargs)
-        except BaseException:
-            bus.shutdown()
-            raise
-
     @classmethod
     def from_endpoint(
         cls,
@@ -429,21 +478,15 @@ class CanMotorClient:
         **kwargs: Any,
     ) -> CanMotorClient:
         """From an endpoint ``{"can": {"interface", "channel", "bitrate"}, "nodes": [...]}`` (dict,
-        JSON text or CanEndpoint). ``axis``: settings for every node (its node id replaced), or
-        one AxisConfig per node id; defaults when None. ``sleep_after_open`` (slcan, s) overrides
+        JSON text or CanEndpoint), open. ``axis``: settings for every node (its node id replaced),
+        or one AxisConfig per node id; defaults when None. ``sleep_after_open`` (slcan, s) overrides
         the endpoint's; other keyword arguments go to the constructor."""
         if not isinstance(endpoint, CanEndpoint):
             overrides = {} if sleep_after_open is None else {"sleep_after_open": sleep_after_open}
             endpoint = CanEndpoint.from_dict(endpoint, **overrides)
         elif sleep_after_open is not None:
             endpoint = CanEndpoint(dataclasses.replace(endpoint.bus, sleep_after_open=sleep_after_open), endpoint.nodes)
-        return cls.open(endpoint.bus, axes_for(endpoint.nodes, axis), **kwargs)
-
-    def __enter__(self) -> CanMotorClient:
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
+        return cls(endpoint.bus, axes_for(endpoint.nodes, axis), **kwargs).open()
 
     # ------------------------------------------------------------------------- accessors
     @property
@@ -461,6 +504,7 @@ class CanMotorClient:
 
     @property
     def closed(self) -> bool:
+        """True while not open (before ``open()`` and after ``close()``): ``not is_open``."""
         return self._closed
 
     @property
@@ -786,35 +830,38 @@ class CanMotorClient:
 
     def close(self) -> None:
         """Bring every axis to IDLE (best effort, at most ``close_timeout_s``), then stop the stream,
-        the Notifier and (when owned) the bus. Idempotent."""
-        if self._closed:
-            return
-        try:
-            with self._lock:
-                targets = [
-                    n
-                    for n, a in self._axes.items()
-                    if a.phase != _PHASE_OFF or (a.heartbeat is not None and not self._lost(a))
-                ]
-            if targets and self._close_timeout_s > 0:
-                try:
-                    self.idle(targets, timeout_s=self._close_timeout_s / 2)
-                except CanMotorError as exc:
-                    _log.warning("close: %s", exc)
-            else:
-                self._release(list(self._axes))
-        finally:
-            self._closed = True
-            self._stream_stop.set()
-            if self._stream_thread is not None:
-                self._stream_thread.join(2.0)
-            if self._notifier is not None:
-                self._notifier.stop(timeout=2.0)
-            if self._owns_bus:
-                try:
-                    self.bus.shutdown()
-                except (can.CanError, OSError) as exc:
-                    _log.warning("close: bus shutdown failed: %s", exc)
+        the Notifier and (when owned) the bus. Idempotent; never raises for a bus already gone."""
+        with self._open_lock:
+            if self._closed:
+                return
+            try:
+                with self._lock:
+                    targets = [
+                        n
+                        for n, a in self._axes.items()
+                        if a.phase != _PHASE_OFF or (a.heartbeat is not None and not self._lost(a))
+                    ]
+                if targets and self._close_timeout_s > 0:
+                    try:
+                        self.idle(targets, timeout_s=self._close_timeout_s / 2)
+                    except CanMotorError as exc:
+                        _log.warning("close: %s", exc)
+                else:
+                    self._release(list(self._axes))
+            finally:
+                self._closed = True
+                self._stream_stop.set()
+                if self._stream_thread is not None:
+                    self._stream_thread.join(2.0)
+                    self._stream_thread = None
+                if self._notifier is not None:
+                    self._notifier.stop(timeout=2.0)
+                    self._notifier = None
+                if self._owns_bus and self._bus is not None:
+                    try:
+                        self._bus.shutdown()
+                    except (can.CanError, OSError) as exc:
+                        _log.warning("close: bus shutdown failed: %s", exc)
 
     # ------------------------------------------------------------------------- health
     def status(self, node: int, now: float | None = None) -> AxisStatus:
@@ -1106,7 +1153,9 @@ class CanMotorClient:
 
     def _check_open(self) -> None:
         if self._closed:
-            raise CanMotorError(f"client on {self.description} is closed")
+            if self._bus is None:
+                raise ClientClosedError(f"client on {self.description} is not open yet: call open()")
+            raise ClientClosedError(f"client on {self.description} is closed")
 
 
 class MotorAxis:
@@ -1150,13 +1199,16 @@ class MotorAxis:
 
 
 __all__ = [
+    "AxisLostError",
     "AxisStatus",
     "BringUpError",
     "BringUpReport",
+    "BusLostError",
     "BusOpenError",
     "BusSendError",
     "CanMotorClient",
     "CanMotorCounters",
+    "ClientClosedError",
     "EncoderEstimate",
     "ErrorStatus",
     "Heartbeat",

@@ -13,10 +13,18 @@ address of the first datagram that carries the autopilot's HEARTBEAT. Datagrams 
 address are refused (not parsed, counted in ``LinkStats.datagrams_refused``) and everything this
 side sends goes to the bound peer only, so one spoofed packet can neither inject messages nor
 redirect the setpoint stream. Until the peer is bound nothing is sent.
+
+The client follows the driver contract (``drivers.base``): ``open()`` returns the client (a
+:class:`~drivers.mavlink.errors.ConnectionLostError` when the endpoint cannot be opened),
+``close()`` is idempotent, ``is_open``, context manager; every error is a
+:class:`~drivers.mavlink.errors.MavlinkError`. A lost link is a ``LinkLostError``
+(``require_link``): the autopilot silent past ``link_timeout_s``, or, as a ``ConnectionLostError``,
+the socket or serial port failing under the receive thread (``connection_error``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import math
 import socket
@@ -26,20 +34,23 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Self
 
 from pymavlink import mavutil
 
 import drivers.mavlink  # noqa: F401  (selects MAVLink 2 before pymavlink is imported)
 from core.logging import get_logger
+from drivers.base import DriverClient
 from drivers.mavlink.errors import (
     AutopilotNotFoundError,
     CommandDeniedError,
     CommandError,
     CommandTimeoutError,
     CommandUnsupportedError,
+    ConnectionLostError,
     LinkLostError,
     MavlinkError,
+    NotOpenError,
     ParameterError,
 )
 from drivers.mavlink.px4 import Px4Mode, mode_from_custom
@@ -221,7 +232,7 @@ class LinkStats:
     setpoint_times: deque[float] = field(default_factory=lambda: deque(maxlen=5000))
 
 
-class MavlinkClient:
+class MavlinkClient(DriverClient):
     """The companion side of the link. ``open()`` starts the threads; ``close()`` stops them."""
 
     def __init__(self, config: MavlinkConfig, connect: Callable[..., Any] = mavutil.mavlink_connection) -> None:
@@ -242,24 +253,43 @@ class MavlinkClient:
         self.stats = LinkStats()
         self._peer_filter: UdpPeerFilter | None = None
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=100)
+        self._connection_error: str | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
-    def open(self) -> MavlinkClient:
+    def open(self) -> Self:
+        """Open the connection, start the receive and send threads (no-op when open) and return the
+        client. ``ConnectionLostError`` when the endpoint cannot be opened, ``SigningKeyError`` for
+        a refused key file; an OSError of the tlog file is raised as it is."""
         if self._conn is not None:
             return self
-        self._conn = self._connect(self.config.connection, source_system=self.config.system_id,
-                                   source_component=self.config.component_id, dialect="common")
-        self._peer_filter = None
-        if self.config.connection.startswith("udpin:") and hasattr(self._conn, "port"):
-            peer = parse_peer(self.config.peer) if self.config.peer else None
-            self._peer_filter = UdpPeerFilter(self._conn, peer)
-        if self.config.signing_key_file:
-            key = load_signing_key(self.config.signing_key_file)
-            self._conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=None,
-                                     link_id=self.config.signing_link_id)
-        if self.config.tlog_path:
-            self._tlog = TlogWriter(self.config.tlog_path)
-            self._conn.mav.set_send_callback(self._tlog.write)
+        try:
+            conn = self._connect(self.config.connection, source_system=self.config.system_id,
+                                 source_component=self.config.component_id, dialect="common")
+        except OSError as exc:  # a socket that cannot bind, a serial device absent (SerialException)
+            raise ConnectionLostError(f"cannot open the MAVLink connection {self.config.connection}: "
+                                      f"{exc}") from exc
+        try:
+            self._peer_filter = None
+            if self.config.connection.startswith("udpin:") and hasattr(conn, "port"):
+                peer = parse_peer(self.config.peer) if self.config.peer else None
+                self._peer_filter = UdpPeerFilter(conn, peer)
+            if self.config.signing_key_file:
+                key = load_signing_key(self.config.signing_key_file)
+                conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=None,
+                                   link_id=self.config.signing_link_id)
+            if self.config.tlog_path:
+                self._tlog = TlogWriter(self.config.tlog_path)
+                conn.mav.set_send_callback(self._tlog.write)
+        except BaseException:
+            with contextlib.suppress(Exception):
+                conn.close()
+            if self._tlog is not None:
+                self._tlog.close()
+                self._tlog = None
+            self._peer_filter = None
+            raise
+        self._conn = conn
+        self._connection_error = None
         self._stop.clear()
         self._threads = [threading.Thread(target=self._receive_loop, name="mavlink-rx", daemon=True),
                          threading.Thread(target=self._send_loop, name="mavlink-tx", daemon=True)]
@@ -268,40 +298,50 @@ class MavlinkClient:
         return self
 
     def close(self) -> None:
+        """Stop the threads (each joined up to 2 s) and close the connection and the tlog; a no-op
+        when closed, and silent about a connection already gone."""
         self._stop.set()
         for thread in self._threads:
             thread.join(2.0)
         self._threads = []
-        if self._conn is not None:
-            try:
-                self._conn.close()
-                if self._tlog is not None:
-                    self._tlog.close()
-                    self._tlog = None
-            finally:
-                self._conn = None
+        conn, self._conn = self._conn, None
+        try:
+            if conn is not None:
+                with contextlib.suppress(OSError):
+                    conn.close()
+        finally:
+            if self._tlog is not None:
+                tlog, self._tlog = self._tlog, None
+                tlog.close()
 
     @property
     def is_open(self) -> bool:
+        """True between ``open()`` and ``close()``."""
         return self._conn is not None
 
-    def __enter__(self) -> MavlinkClient:
-        return self.open()
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    @property
+    def connection_error(self) -> str | None:
+        """The receive thread's last connection failure (None: the connection works)."""
+        return self._connection_error
 
     # -- threads -----------------------------------------------------------------------------
     def _receive_loop(self) -> None:
+        conn = self._conn
         while not self._stop.is_set():
             try:
-                message = self._conn.recv_match(blocking=True, timeout=0.05)
-            except Exception:  # pymavlink raises OSError and its own errors on a broken port
-                log.exception("MAVLink receive failed")
+                message = conn.recv_match(blocking=True, timeout=0.05)
+            except Exception as exc:  # pymavlink raises OSError and its own errors on a broken port
+                text = f"{type(exc).__name__}: {exc}"
+                if text != self._connection_error:  # logged once, not at every retry
+                    log.exception("MAVLink receive failed", extra={"error": text})
+                self._connection_error = text
                 self._stop.wait(0.1)
                 continue
             if message is None:
                 continue
+            if self._connection_error is not None:
+                log.info("MAVLink connection receiving again", extra={"error": self._connection_error})
+                self._connection_error = None
             self._on_message(message)
 
     def _on_message(self, message: Any) -> None:
@@ -365,8 +405,11 @@ class MavlinkClient:
             self._stop.wait(max(0.0, next_tick - time.monotonic()))
 
     def _send(self, build: Callable[[Any], None]) -> None:
+        conn = self._conn
+        if conn is None:
+            raise NotOpenError(f"the MAVLink link {self.config.connection} is not open; call open()")
         with self._send_lock:
-            build(self._conn.mav)
+            build(conn.mav)
 
     def _send_setpoint(self, setpoint: Setpoint) -> None:
         boot_ms = int(time.monotonic() * 1000) & 0xFFFFFFFF
@@ -493,7 +536,13 @@ class MavlinkClient:
         self.wait_for(fresh, timeout, "a local position estimate")
 
     def require_link(self) -> None:
+        """Raise ``LinkLostError`` when the autopilot is silent past ``link_timeout_s`` (a
+        ``ConnectionLostError`` when the connection itself failed meanwhile)."""
         if not self.link_alive():
+            error = self._connection_error
+            if error is not None:
+                raise ConnectionLostError(f"the MAVLink connection failed ({error}); nothing from the "
+                                          f"autopilot for {self.silence_s():.1f} s")
             raise LinkLostError(f"nothing from the autopilot for {self.silence_s():.1f} s")
 
     # -- commands ----------------------------------------------------------------------------

@@ -1,18 +1,33 @@
-"""Errors of the MAVLink link, each saying what went wrong in terms of the protocol."""
+"""Errors of the MAVLink link, each saying what went wrong in terms of the protocol.
+
+Every one derives from :class:`MavlinkError`, itself a :class:`drivers.base.DriverError`; a link that
+is gone (the autopilot silent past the link timeout, never heard at all, or the socket or serial
+port failing) is a :class:`drivers.base.LinkLostError` (the driver contract, ``drivers.base``).
+"""
 
 from __future__ import annotations
 
+from drivers import base
 
-class MavlinkError(Exception):
+
+class MavlinkError(base.DriverError):
     """Base class of every MAVLink link error."""
 
 
-class AutopilotNotFoundError(MavlinkError):
-    """No autopilot heartbeat arrived within the wait."""
+class NotOpenError(MavlinkError):
+    """An operation on a client that is not open (call ``open()`` first)."""
 
 
-class LinkLostError(MavlinkError):
-    """The autopilot's heartbeats stopped (about 3 s without one)."""
+class LinkLostError(MavlinkError, base.LinkLostError):
+    """The autopilot went silent: no message of any kind within the link timeout (about 3 s)."""
+
+
+class ConnectionLostError(LinkLostError):
+    """The connection itself failed: the endpoint cannot be opened, or its socket or serial port is gone."""
+
+
+class AutopilotNotFoundError(LinkLostError):
+    """No autopilot heartbeat arrived within the wait (the endpoint answers nothing)."""
 
 
 class CommandError(MavlinkError):

@@ -20,48 +20,67 @@ landed and disarmed, and exits 5. If the autopilot leaves OFFBOARD during the sc
 failsafe, or a pilot), the daemon does not take control back: the same landing, exit 5.
 
 Exit codes: 0 mission completed and landed (also after a SIGTERM/SIGINT that ended it early and
-landed); 1 any other error; 2 the outputs cannot be written; 3 no autopilot; 4 a command or
+landed); 1 any other error; 2 the configuration (the signing key file included) or the outputs
+cannot be used; 3 no autopilot (the connection cannot be opened, or no heartbeat); 4 a command or
 parameter not accepted before takeoff (refused, or unanswered as on a signed link without the
 key); 5 control lost in flight (lost link or OFFBOARD left), landing commanded when possible and
 landed; 6 the link was lost in flight and did not return within ``flight.land_timeout_s`` (the
 autopilot's failsafe is in charge, the landing is not confirmed); 7 the takeoff did not reach its
 height within ``flight.takeoff_timeout_s`` (the vehicle held or blocked): landed and disarmed.
 
+The health file ends "finalized" after 0 and 5 (5 with ``control_lost``, the reason): the vehicle
+is landed; every other code ends it "fault" with ``last_error`` (a configuration the loader refuses
+exits 2 before any health file is written).
+
+It runs on the one daemon lifecycle (``onboard.runtime.lifecycle``): configure opens the outputs and
+the link (the receive thread and the send thread, which keeps the heartbeat and the setpoint
+stream); ``[realtime]`` (:class:`~onboard.runtime.realtime.RealtimeConfig`: SCHED_FIFO, locked
+memory, the interpreter's 0.5 ms switch interval) is then applied to every thread of the process,
+the link's included, before the mission starts; the health file says "active" from the first phase
+of the mission (waiting for the autopilot) on, and each ``step`` runs the next phase (the command
+script's commands one at a time, each flown by its own timed loop at ``flight.rate_hz``); while
+control is lost it says "safe". Deactivate makes the vehicle safe (lands it) when the mission did
+not end landed; finalize writes the summary and closes the link.
+
 Every MAVLink message received goes to a tlog (pymavlink's format, opened by standard tools);
-each command's result goes to the MCAP telemetry log and the health file. ``[realtime]``
-(:class:`~onboard.runtime.realtime.RealtimeConfig`) is applied before the link's threads start,
-so the setpoint stream's thread runs under it.
+each command's result goes to the MCAP telemetry log and the health file.
 """
 
 from __future__ import annotations
 
-import gc
 import math
-import signal
-import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import FrameType
 from typing import Any
 
 from core.logging import get_logger
 from drivers.mavlink.client import TYPE_MASK_POSITION_VELOCITY_YAW, MavlinkClient, MavlinkConfig, Setpoint
-from drivers.mavlink.errors import AutopilotNotFoundError, CommandError, LinkLostError, MavlinkError, ParameterError
+from drivers.mavlink.errors import (
+    AutopilotNotFoundError,
+    CommandError,
+    ConnectionLostError,
+    LinkLostError,
+    MavlinkError,
+    ParameterError,
+    SigningKeyError,
+)
 from drivers.mavlink.px4 import Px4Mode
 from onboard.control.quad_commands import Pose, QuadCommand, QuadCommandConfig, parse_command, plan_command
+from onboard.runtime import daemon as runtime_daemon
 from onboard.runtime.config import bounded
-from onboard.runtime.daemon import daemon_main
-from onboard.runtime.health import HealthReporter
-from onboard.runtime.realtime import RealtimeConfig, apply_realtime
+from onboard.runtime.daemon import module_cli
+from onboard.runtime.lifecycle import LifecycleDaemon, LifecycleError, Phase
+from onboard.runtime.loop import LoopTick
+from onboard.runtime.realtime import RealtimeConfig
 from onboard.runtime.telemetry import TelemetryWriter
 
 log = get_logger("jetbridge.quad")
 MAV_LANDED_STATE_ON_GROUND = 1
 EXIT_OK, EXIT_ERROR, EXIT_OUTPUTS, EXIT_NO_AUTOPILOT, EXIT_NOT_ACCEPTED = 0, 1, 2, 3, 4
 EXIT_CONTROL_LOST, EXIT_LINK_NOT_BACK, EXIT_TAKEOFF_FAILED = 5, 6, 7
-GIL_SWITCH_INTERVAL_S = 0.0005
 
 
 @dataclass(frozen=True)
@@ -102,13 +121,15 @@ class FlightConfig:
 
 
 @dataclass(frozen=True)
-class OutputConfig:
-    """Where the tlog (MAVLink), telemetry (MCAP) and health file (JSON) go; unset = not written."""
+class QuadOutputConfig(runtime_daemon.OutputConfig):
+    """The daemon's outputs (:class:`onboard.runtime.daemon.OutputConfig`: telemetry MCAP, health
+    file JSON, health period in s) and the tlog of every MAVLink message received; unset = not written."""
 
     tlog: Path | None = None
-    telemetry: Path | None = None
-    health: Path | None = None
-    health_period_s: float = bounded(1.0, gt=0.0, doc="health file period (s)")
+
+
+#: The name of the quad's ``[output]`` table type for its configurations and the harness.
+OutputConfig = QuadOutputConfig
 
 
 @dataclass(frozen=True)
@@ -116,7 +137,7 @@ class QuadConfig:
     link: LinkConfig = field(default_factory=LinkConfig)
     flight: FlightConfig = field(default_factory=FlightConfig)
     commands: QuadCommandConfig = field(default_factory=QuadCommandConfig)
-    output: OutputConfig = field(default_factory=OutputConfig)
+    output: QuadOutputConfig = field(default_factory=QuadOutputConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
 
@@ -141,7 +162,7 @@ class OffboardLostError(MavlinkError):
     """The autopilot left OFFBOARD during the command script: something else has control."""
 
 
-class LinkInterruptedError(MavlinkError):
+class LinkInterruptedError(LinkLostError):
     """The autopilot was silent longer than ``link.interruption_s`` while armed."""
 
 
@@ -150,14 +171,17 @@ class TakeoffFailedError(MavlinkError):
 
 
 class QuadMission:
-    """Takeoff, the command script, landing; ``abort()`` from any thread ends it safely."""
+    """Takeoff, the command script, landing; ``abort()`` from any thread ends it safely.
+
+    ``phases()`` runs it one phase at a time (``run()`` all at once); ``on_phase(name)`` is called at
+    each change of ``phase`` (the daemon publishes its health there)."""
 
     def __init__(self, config: QuadConfig, client: MavlinkClient, telemetry: TelemetryWriter | None = None,
-                 health: HealthReporter | None = None) -> None:
+                 on_phase: Callable[[str], None] | None = None) -> None:
         self.config = config
         self.client = client
         self.telemetry = telemetry
-        self.health = health
+        self.on_phase = on_phase
         self.results: list[CommandResult] = []
         self.phase = "starting"
         self.hover_height_errors: list[float] = []
@@ -199,10 +223,8 @@ class QuadMission:
 
     def _set_phase(self, phase: str) -> None:
         self.phase = phase
-        if self.health is not None:
-            self.health.update(state="active", phase=phase, link="up" if self.client.link_alive() else "lost",
-                               commands_done=len(self.results))
-            self.health.maybe_publish(force=True)
+        if self.on_phase is not None:
+            self.on_phase(phase)
 
     def _sleep(self, seconds: float) -> None:
         if self._abort.wait(seconds):
@@ -210,29 +232,43 @@ class QuadMission:
 
     # -- the mission -------------------------------------------------------------------------
     def run(self) -> None:
+        """The whole mission (every phase of :meth:`phases`)."""
+        for _ in self.phases():
+            pass
+
+    def phases(self) -> Iterator[str]:
+        """The mission one phase at a time: each ``next`` runs the next phase and yields the name
+        of the phase done (waiting for the autopilot, arming, taking off, switching to offboard,
+        each command of the script, landing); its errors end the mission."""
         cfg = self.config
         self._set_phase("waiting for the autopilot")
         self.client.wait_for_autopilot(cfg.link.autopilot_timeout_s)
         self.client.wait_for_position(cfg.link.position_timeout_s)
         self.client.set_param("MIS_TAKEOFF_ALT", cfg.commands.height_m)
         self._check()
+        yield self.phase
         self._set_phase("arming")
         self._armed_by_us = True  # from the first arm command on, a silent link ends the mission
         self._command(self.client.arm)
+        yield self.phase
         self._set_phase("taking off")
         self._command(self.client.takeoff)
         self._wait_for_height()
+        yield self.phase
         pose = self._pose()
         plan_start = Pose(pose.x, pose.y, -cfg.commands.height_m, pose.yaw)
         self._set_phase("switching to offboard")
         self._command(lambda: self.client.start_offboard(self._setpoint_at_rest(plan_start)))
         self._in_offboard = True
         self._event("offboard", setpoint_hz=cfg.link.setpoint_hz)
+        yield self.phase
         for index, command in enumerate(cfg.flight.commands, 1):
             self._check()
             self._set_phase(f"command {index}/{len(cfg.flight.commands)}: {command.name.lower()}")
             plan_start = self._fly(command, plan_start)
+            yield self.phase
         self.land()
+        yield self.phase
 
     def _command(self, send: Any) -> None:
         """A command in flight: unanswered because the link is down counts as an interruption."""
@@ -382,80 +418,152 @@ class QuadMission:
         }
 
 
-def run(config: QuadConfig) -> int:
-    """Run the mission; the exit code (the module docstring lists them)."""
-    try:
-        for path in (config.output.tlog, config.output.telemetry, config.output.health):
-            if path is not None:
-                path.parent.mkdir(parents=True, exist_ok=True)
-        telemetry = TelemetryWriter(config.output.telemetry) if config.output.telemetry else None
-    except OSError as exc:
-        log.error("cannot write the daemon's outputs", extra={"error": str(exc)})
-        return 2
-    health = HealthReporter(config.output.health, period=config.output.health_period_s)
-    realtime = apply_realtime(config.realtime)  # before the link's threads: they inherit it
-    # The setpoint stream's thread waits for the interpreter lock when it wakes; a thread parsing a
-    # burst of telemetry holds it up to the switch interval (5 ms by default), a period error the
-    # autopilot sees. 0.5 ms keeps that wait below the stream's 2 ms budget at 100 Hz.
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-    health.update(realtime=realtime.as_dict())
-    client = MavlinkClient(MavlinkConfig(
-        connection=config.link.connection, setpoint_hz=config.link.setpoint_hz,
-        command_timeout_s=config.link.command_timeout_s, command_retries=config.link.command_retries,
-        signing_key_file=config.link.signing_key_file, peer=config.link.peer,
-        tlog_path=str(config.output.tlog) if config.output.tlog else None))
-    mission = QuadMission(config, client, telemetry, health)
+class QuadDaemon(LifecycleDaemon[QuadConfig]):
+    """The quad daemon on the one lifecycle (``onboard.runtime.lifecycle``): configure opens the
+    link (its threads start), activate starts the mission, each step runs its next phase,
+    deactivate makes the vehicle safe when the mission did not end landed, finalize writes the
+    summary and closes the link. ``client``: use this one instead of building the configured one."""
 
-    def _on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("signal received; landing", extra={"signal": signal.Signals(signum).name})
-        mission.abort()
+    name = "quad"
+    config_type = QuadConfig
 
-    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    code = 0
-    try:
-        client.open()
-        # Everything allocated so far lives for the whole flight: out of the collector's reach, a
-        # full collection (which holds the interpreter lock) stays short.
-        gc.freeze()
-        mission.run()
-    except Aborted:
-        log.warning("mission stopped before its end", extra={"phase": mission.phase})
-        code = 0
-    except AutopilotNotFoundError as exc:
-        log.error("flight controller unavailable", extra={"error": str(exc)})
-        code = 3
-    except (OffboardLostError, LinkInterruptedError) as exc:
-        log.error("control lost in flight; landing once the link allows", extra={"error": str(exc),
-                                                                              "phase": mission.phase})
-        code = mission.land_after_loss(str(exc))
-    except TakeoffFailedError as exc:
-        log.error("takeoff failed", extra={"error": str(exc), "phase": mission.phase})
-        code = EXIT_TAKEOFF_FAILED
-    except (CommandError, ParameterError) as exc:
-        log.error("the autopilot did not accept a command or parameter",
-                  extra={"error": str(exc), "phase": mission.phase})
-        code = EXIT_NOT_ACCEPTED
-    except Exception as exc:
-        log.exception("mission failed", extra={"error": str(exc), "phase": mission.phase})
-        code = 1
-    finally:
-        if client.is_open and mission.phase not in ("landed", "starting", "waiting for the autopilot") \
-                and not mission.phase.startswith("control lost"):
-            outcome = mission.make_safe()
-            log.info("vehicle made safe", extra={"outcome": outcome})
-        summary = mission.summary()
-        log.info("quad stopped", extra=summary)
-        if telemetry is not None:
-            telemetry.log("/quad/summary", summary)
-            telemetry.close()
-        health.update(state="finalized", **summary)
-        health.maybe_publish(force=True)
-        client.close()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    return code
+    def __init__(self, config: QuadConfig, client: MavlinkClient | None = None) -> None:
+        super().__init__(config)
+        self.client = client
+        self.mission: QuadMission | None = None
+        #: The exit code of a mission that ended without an error (0, or 5 after a lost control).
+        self.exit_code = EXIT_OK
+        self.control_lost: str | None = None
+        self._phases: Iterator[str] | None = None
+
+    # ------------------------------------------------------------------------------ lifecycle
+    def on_configure(self) -> None:
+        cfg = self.config
+        if cfg.output.tlog is not None:
+            cfg.output.tlog.parent.mkdir(parents=True, exist_ok=True)
+        if self.client is None:
+            try:
+                link = MavlinkConfig(
+                    connection=cfg.link.connection, setpoint_hz=cfg.link.setpoint_hz,
+                    command_timeout_s=cfg.link.command_timeout_s, command_retries=cfg.link.command_retries,
+                    signing_key_file=cfg.link.signing_key_file, peer=cfg.link.peer,
+                    tlog_path=str(cfg.output.tlog) if cfg.output.tlog else None)
+            except ValueError as exc:
+                raise LifecycleError(f"link configuration: {exc}", EXIT_OUTPUTS) from exc
+            self.client = MavlinkClient(link)
+        self.mission = QuadMission(cfg, self.client, self.telemetry, on_phase=self._on_phase)
+        self.client.open()
+
+    def on_activate(self) -> None:
+        assert self.mission is not None
+        self._phases = self.mission.phases()
+
+    def step(self, tick: LoopTick | None) -> bool | None:
+        """The mission's next phase; False once it has ended (landed, stopped, or control lost)."""
+        assert self.mission is not None and self._phases is not None
+        mission = self.mission
+        try:
+            next(self._phases)
+        except StopIteration:
+            return False
+        except Aborted:  # a stop request: deactivate lands the vehicle
+            return False
+        except (OffboardLostError, LinkInterruptedError) as exc:
+            self.log.error("control lost in flight; landing once the link allows",
+                           extra={"error": str(exc), "phase": mission.phase})
+            self.control_lost = str(exc)
+            self.set_safe(f"control lost: {exc}")
+            code = mission.land_after_loss(str(exc))
+            if code != EXIT_CONTROL_LOST:
+                raise LifecycleError(f"control lost in flight ({exc}); the landing is not confirmed", code) from exc
+            self.exit_code = code
+            return False
+        return None
+
+    def on_deactivate(self) -> None:
+        mission, client = self.mission, self.client
+        if mission is None or client is None or not client.is_open:
+            return
+        if mission.phase in ("landed", "starting", "waiting for the autopilot") \
+                or mission.phase.startswith("control lost"):
+            return
+        if self.stop_requested:
+            self.log.warning("mission stopped before its end", extra={"phase": mission.phase})
+        outcome = mission.make_safe()
+        self.log.info("vehicle made safe", extra={"outcome": outcome})
+
+    def on_finalize(self) -> None:
+        try:
+            if self.mission is not None:
+                summary = self.mission.summary()
+                self.log.info("quad stopped", extra=summary)
+                if self.telemetry is not None:
+                    self.telemetry.log("/quad/summary", summary)
+                self.health.update(**summary)
+        finally:
+            if self.client is not None:
+                self.client.close()
+
+    def health_fields(self) -> dict[str, Any]:
+        mission, client = self.mission, self.client
+        if mission is None or client is None:
+            return {}
+        return {"phase": mission.phase, "link": "up" if client.link_alive() else "lost",
+                "commands_done": len(mission.results), "control_lost": self.control_lost}
+
+    def on_error(self, exc: Exception, phase: Phase) -> int:
+        where = self.mission.phase if self.mission is not None else phase
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        extra = {"error": str(exc), "phase": where}
+        if isinstance(exc, LifecycleError):
+            self.log.error(str(exc), extra=extra)
+            return exc.code
+        if isinstance(exc, AutopilotNotFoundError) or (isinstance(exc, ConnectionLostError) and phase == "configure"):
+            self.log.error("flight controller unavailable", extra=extra)
+            return EXIT_NO_AUTOPILOT
+        if isinstance(exc, TakeoffFailedError):
+            self.log.error("takeoff failed", extra=extra)
+            return EXIT_TAKEOFF_FAILED
+        if isinstance(exc, CommandError | ParameterError):
+            self.log.error("the autopilot did not accept a command or parameter", extra=extra)
+            return EXIT_NOT_ACCEPTED
+        if isinstance(exc, SigningKeyError):
+            self.log.error(f"signing key refused: {exc}", extra=extra)
+            return EXIT_OUTPUTS
+        if isinstance(exc, OSError) and phase == "configure":
+            self.log.error("cannot write the daemon's outputs", extra=extra)
+            return EXIT_OUTPUTS
+        self.log.exception("mission failed", extra=extra)
+        return EXIT_ERROR
+
+    def request_stop(self) -> None:
+        """Stop (a signal): the mission is aborted where it is, and deactivate lands the vehicle."""
+        super().request_stop()
+        if self.mission is not None:
+            self.mission.abort()
+
+    def run(self) -> int:
+        """Run the lifecycle; the exit code (the module docstring lists them)."""
+        code = super().run()
+        return self.exit_code if code == EXIT_OK else code
+
+    # ------------------------------------------------------------------------------ internals
+    def _on_phase(self, phase: str) -> None:
+        self.publish_health(force=True)
+
+
+def run(config: QuadConfig, client: MavlinkClient | None = None) -> int:
+    """Run the mission; the exit code (the module docstring lists them). ``client``: use this one
+    instead of building the configured one."""
+    return QuadDaemon(config, client).run()
 
 
 def main(config_path: str | Path, *, log_format: str = "json", log_level: str = "INFO") -> int:
     """Entry point of ``jetbridge daemon quad --config FILE``."""
-    return daemon_main(config_path, QuadConfig, run, "jetbridge.quad", log_format=log_format, log_level=log_level)
+    return QuadDaemon.main(config_path, log_format=log_format, log_level=log_level)
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(module_cli("onboard.daemons.quad", __doc__.splitlines()[0], main))

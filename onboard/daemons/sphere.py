@@ -18,61 +18,66 @@ control tick (100 Hz, absolute deadlines) it
    the car drives straight at the reference speed) and the balance controller (e_φ = φ − φ_b →
    Δv_x) when ``control.balance`` is on, combines them and converts with eq. 2
    (``onboard.control.sphere_fuzzy``);
-5. sends the wheel speeds as motor speeds (× ``drive.gear_ratio``, × ``drive.motor_direction``)
-   as Set_Input_Vel at once, from the tick (``send_velocities``): the frames leave on the loop's
-   absolute deadlines; the client's stream thread feeds them (and with them the controllers'
-   watchdogs) only when a tick is more than half a period late, or while the loop holds after a
-   fault.
+5. turns the wheel speeds into motor speeds (× ``drive.gear_ratio``, × ``drive.motor_direction``)
+   and stores them as the axes' setpoints.
+
+Output timing: each tick *begins* by sending, as Set_Input_Vel to both axes, the setpoints the
+previous tick computed (``send_velocities``), and only then receives and computes. The frames
+leave on the loop's absolute deadlines, at a fixed point of the tick, whatever the step's compute
+time (a few ms at p99 on a loaded computer), at the cost of one period (10 ms at 100 Hz) of fixed
+latency between the readings and the setpoints computed from them, as in control loops on
+fixed-rate I/O. The client's stream thread feeds the axes (and with them the controllers'
+watchdogs) on its own only when a tick is more than half a period late; after a fault nothing is
+streamed.
 
 Safety: both axes go to IDLE on SIGTERM/SIGINT, on any error in the control step, when the IMU
 goes silent (a reading older than ``imu.max_age_s``) or freezes (identical readings for
 ``imu.frozen_after_s``), and when an axis is lost (no heartbeat), drops out of
 closed loop (watchdog, fault) or the bus fails (``CanMotorClient.health``). After a fault the
-daemon exits with code 3 (``safety.on_fault = "exit"``, for systemd to restart it) or stays up
-with the axes idle (``"hold"``). Exit codes: 0 stopped by a signal or done, 1 an unexpected
-exception, 2 configuration or outputs, 3 bus, axes or IMU absent or lost.
+daemon exits with code 3 (``safety.on_fault = "exit"``, health "fault", for systemd to restart
+it) or stays up with the axes idle (``"hold"``, health "safe"). Exit codes: 0 stopped by a signal
+or done, 1 an unexpected exception, 2 configuration or outputs, 3 bus, axes or IMU absent or lost.
+
+Lifecycle (``onboard.runtime.lifecycle``, health states of ``HEALTH_STATES``): configuring (the
+outputs, then the CAN bus and the client: :class:`SphereDaemon`'s ``on_configure``) → inactive →
+``[realtime]`` → activate (the IMU, the bring-up) → active (the control loop) → deactivating
+(both axes to IDLE, the client closed) → finalized, or fault.
 
 Scheduling: ``[realtime]`` (:class:`onboard.runtime.realtime.RealtimeConfig`; default SCHED_FIFO
 priority 50 and locked memory, falling back to SCHED_OTHER with the reason logged and in the health
-file), applied before the CAN client's threads start, so the control loop, the Set_Input_Vel stream
-and the receiver all run under it; after the bring-up the objects built so far are frozen out of
-the garbage collector's full collections (``gc.freeze``). The ``slcan`` link is read in whole reads
-(:mod:`drivers.canmotor.slcan_reader`), not one byte per call.
+file; the interpreter's switch interval ``switch_interval_s``, 0.5 ms, so the stream thread gets the
+interpreter within that of its deadline while the step runs), applied by the lifecycle after
+configure to every thread of the process, so the control loop, the Set_Input_Vel stream, the
+receiver and the telemetry writer all run under it before the loop starts; after the bring-up the
+objects built so far are frozen out of the garbage collector's full collections (``gc.freeze``).
+The ``slcan`` link is read in whole reads (:mod:`drivers.canmotor.slcan_reader`), not one byte per
+call.
 
 Telemetry (MCAP): ``/sphere/state`` and ``/sphere/cmd`` every tick, ``/sphere/bus`` every second
 (frame counters), ``/sphere/event``, and at the end ``/sphere/loop`` (loop timing) and
-``/sphere/summary``; the health file carries the phase, the errors and the loop statistics.
+``/sphere/summary``, and ``/sphere/lifecycle`` (the state changes); the health file carries the
+state, the phase, the errors, the path progress, the CPU share and the loop statistics.
 Units: m, s, rad (degrees only where a name says ``_deg``), rev and rev/s at the motors.
 """
 
 from __future__ import annotations
 
 import contextlib
-import gc
 import math
-import signal
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import FrameType
 from typing import Any, Literal
 
 import numpy as np
 
-from core.clock import Clock, WallClock
+from core.clock import Clock
 from core.logging import get_logger
 from drivers.canmotor import imu as imu_codec
-from drivers.canmotor.client import (
-    BringUpError,
-    BusOpenError,
-    BusSendError,
-    CanMotorClient,
-    NodeNotFoundError,
-    open_bus,
-)
+from drivers.canmotor.client import CanMotorClient, open_bus
 from drivers.canmotor.config import AxisConfig, CanBusConfig
-from drivers.canmotor.errors import CanMotorError
+from drivers.canmotor.errors import BringUpError, BusOpenError, BusSendError, CanMotorError, NodeNotFoundError
 from drivers.canmotor.imu import ImuReceiver, ImuSnapshot, ImuTap
 from drivers.canmotor.protocol import InputMode
 from onboard.control.sphere_fuzzy import (
@@ -87,10 +92,12 @@ from onboard.control.sphere_paths import PathConfig
 from onboard.control.two_wheel import TwoWheelGeometry
 from onboard.navigation.sphere_odometry import SphereOdometry
 from onboard.runtime.config import bounded
-from onboard.runtime.daemon import daemon_main, module_cli
+from onboard.runtime.daemon import OutputConfig as BaseOutputConfig
+from onboard.runtime.daemon import module_cli
 from onboard.runtime.health import HealthReporter
-from onboard.runtime.loop import FixedRateLoop, LoopStats, LoopTick
-from onboard.runtime.realtime import RealtimeConfig, apply_realtime
+from onboard.runtime.lifecycle import LifecycleDaemon, LifecycleError, Phase
+from onboard.runtime.loop import LoopStats, LoopTick
+from onboard.runtime.realtime import RealtimeConfig
 from onboard.runtime.telemetry import TelemetryWriter
 
 log = get_logger("jetbridge.sphere")
@@ -262,13 +269,15 @@ class SafetyConfig:
 
 
 @dataclass(frozen=True)
-class OutputConfig:
-    """Where the telemetry log (MCAP) and the health file (JSON) go; unset = not written."""
+class SphereOutputConfig(BaseOutputConfig):
+    """The daemon's outputs (:class:`onboard.runtime.daemon.OutputConfig`: the telemetry log and the
+    health file, unset = not written) and the period of ``/sphere/bus`` (s)."""
 
-    telemetry: Path | None = None
-    health: Path | None = None
-    health_period_s: float = bounded(1.0, gt=0.0, doc="health file period (s)")
     bus_stats_period_s: float = bounded(1.0, gt=0.0, doc="/sphere/bus period (s)")
+
+
+#: The ``[output]`` table under the name the harness and older code import.
+OutputConfig = SphereOutputConfig
 
 
 @dataclass(frozen=True)
@@ -285,7 +294,7 @@ class SphereConfig:
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
-    output: OutputConfig = field(default_factory=OutputConfig)
+    output: SphereOutputConfig = field(default_factory=SphereOutputConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
     def __post_init__(self) -> None:
@@ -327,33 +336,51 @@ def open_client(config: SphereConfig, clock: Clock, *, background: bool = True,
     return client, receiver
 
 
-class SphereDaemon:
-    """One control step per tick (``step``); the caller owns the loop, so tests run it in sim time.
+class SphereFaultError(LifecycleError):
+    """The control step found a fault and idled both axes; with ``safety.on_fault = "exit"`` the
+    daemon stops with exit code 3."""
 
-    ``start()`` waits for the IMU and brings the axes up; ``shutdown()`` idles them and closes.
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason, code=3)
+
+
+class SphereDaemon(LifecycleDaemon[SphereConfig]):
+    """The spherical robot's daemon on the one lifecycle (``onboard.runtime.lifecycle``).
+
+    ``on_configure`` opens the CAN client (unless ``client`` and ``imu`` are given: a lock-step
+    test's, on a SimClock ``clock``); ``on_activate`` is :meth:`start` (the IMU, the bring-up);
+    ``step`` is :meth:`control_step` at ``control.rate_hz``; ``on_deactivate`` brings both axes to
+    IDLE and closes the client; ``on_finalize`` writes the summary. A caller that owns the loop
+    (a test) calls ``start()``, ``control_step()`` and ``shutdown()`` itself.
     """
 
-    def __init__(self, config: SphereConfig, client: CanMotorClient, imu: ImuReceiver, clock: Clock,
-                 telemetry: TelemetryWriter | None = None, health: HealthReporter | None = None) -> None:
-        self.config = config
-        self.client = client
-        self.imu = imu
-        self.clock = clock
-        self.telemetry = telemetry
-        self.health = health
+    name = "sphere"
+    config_type = SphereConfig
+
+    def __init__(self, config: SphereConfig, client: CanMotorClient | None = None, imu: ImuReceiver | None = None,
+                 clock: Clock | None = None, telemetry: TelemetryWriter | None = None,
+                 health: HealthReporter | None = None) -> None:
+        super().__init__(config, clock=clock)
+        if (client is None) != (imu is None):
+            raise ValueError("give both the client and its IMU receiver (open_client), or neither")
+        self._client = client
+        self._imu = imu
+        if telemetry is not None:
+            self.telemetry = telemetry
+        if health is not None:
+            self.health = health
         self.path = config.trajectory.build()
         self.controller = SphereFuzzyController(config.geometry, config.motion, config.balance, config.combine.build())
         self.odometry = SphereOdometry(config.odometry.start, config.control.speed_ratio,
                                        config.geometry.wheel_radius, config.odometry.shell_radius,
                                        config.odometry.pitch_correction)
         self.required = required_imu_messages(config)
-        self.loop_stats: LoopStats | None = None
         self.phase = "starting"
         self.fault: str | None = None
-        self.last_error: str | None = None
         self.last_command: SphereCommand | None = None
         self.ticks = 0
-        self.stop_requested = False
+        #: The stream thread sends on its own only when a tick is this late (s): half a period.
+        self._hold_off_s = 0.5 / config.control.rate_hz
         self._t_start: float | None = None
         self._s = 0.0
         self._cross = 0.0
@@ -365,6 +392,101 @@ class SphereDaemon:
         self._next_bus_stats = -math.inf
         self._cpu0 = time.process_time()
         self._wall0 = time.monotonic()
+        self._summarised = False
+
+    @property
+    def client(self) -> CanMotorClient:
+        """The CAN motor client (LifecycleError before ``on_configure`` opened it)."""
+        if self._client is None:
+            raise LifecycleError("the CAN client is not open", code=3)
+        return self._client
+
+    @property
+    def imu(self) -> ImuReceiver:
+        """The IMU receiver the client's bus feeds."""
+        if self._imu is None:
+            raise LifecycleError("the CAN client is not open", code=3)
+        return self._imu
+
+    @property
+    def loop_stats(self) -> LoopStats | None:
+        """The control loop's timing statistics (None before it ran)."""
+        return self.loop.stats if self.loop is not None else None
+
+    # --- the lifecycle hooks -----------------------------------------------------------------
+    def loop_rate_hz(self) -> float:
+        return self.config.control.rate_hz
+
+    def on_configure(self) -> None:
+        """Open the CAN bus and the client (its receive and stream threads start here; the
+        scaffold applies ``[realtime]`` to them before ``on_activate``)."""
+        if self._client is None:
+            self._client, self._imu = open_client(self.config, self.clock)
+
+    def on_activate(self) -> None:
+        """Wait for the IMU and bring both axes up (:meth:`start`)."""
+        try:
+            self.start()
+        except ImuLostError:
+            if self.stop_requested:  # stopped while waiting: a clean stop
+                return
+            raise
+        cfg = self.config
+        log.info("running", extra={"trajectory": cfg.trajectory.kind, "rate_hz": cfg.control.rate_hz,
+                                   "motion": cfg.control.motion, "balance": cfg.control.balance})
+
+    def step(self, tick: LoopTick | None) -> bool:
+        """One control cycle (:meth:`control_step`); after a fault with ``safety.on_fault = "exit"``
+        raises SphereFaultError (exit code 3)."""
+        keep_going = self.control_step(tick)
+        if not keep_going and self.fault is not None:
+            raise SphereFaultError(self.fault)
+        return keep_going
+
+    def on_deactivate(self) -> None:
+        """Zero setpoints, both axes to IDLE and the client closed."""
+        self._rest()
+
+    def on_finalize(self) -> None:
+        """Close the client if still open; the summary to the log, the telemetry and the health file."""
+        self._rest()
+        self._summarise()
+
+    def health_fields(self) -> dict[str, Any]:
+        return {
+            "phase": self.phase, "fault": self.fault, "last_error": self.last_error,
+            "path_progress_m": round(self._s, 3), "cross_track_m": round(self._cross, 4),
+            "cpu_percent": self.cpu_percent(),
+        }
+
+    def on_error(self, exc: Exception, phase: Phase) -> int:
+        """Exit codes: 3 for the bus, the axes or the IMU (absent or lost) and a fault in the loop,
+        2 for the outputs, 1 for anything else (logged with its traceback)."""
+        if isinstance(exc, SphereFaultError):
+            log.error("stopping after the fault", extra={"error": str(exc)})
+            return exc.code
+        if isinstance(exc, LifecycleError):
+            return super().on_error(exc, phase)
+        if isinstance(exc, BusOpenError):
+            self.last_error = str(exc)
+            log.error("CAN bus unavailable", extra={"error": self.last_error})
+            return 3
+        if isinstance(exc, ImuLostError):
+            self.last_error = str(exc)
+            log.error("IMU unavailable", extra={"error": self.last_error})
+            return 3
+        if isinstance(exc, CanMotorError):
+            self.fault = self.last_error = f"{type(exc).__name__}: {exc}"
+            lost = "motor controllers unavailable" if isinstance(exc, NodeNotFoundError | BringUpError) else None
+            log.error(lost or "CAN link failed", extra={"error": self.last_error})
+            return 3
+        if isinstance(exc, OSError) and phase == "configure":
+            self.last_error = f"{type(exc).__name__}: {exc}"
+            log.error("cannot write the daemon's outputs", extra={"error": self.last_error})
+            return 2
+        log.exception(f"{phase} failed; bringing both axes to IDLE")
+        self.last_error = "unexpected exception (see the log)"
+        return 1
 
     # --- start and stop ----------------------------------------------------------------------
     def wait_for_imu(self) -> ImuSnapshot:
@@ -405,41 +527,61 @@ class SphereDaemon:
         self._set_phase("holding the start")
 
     def shutdown(self) -> None:
-        """Both axes to IDLE (the client's close), the final figures to the log and outputs."""
+        """Both axes to IDLE (the client's close), the final figures to the log and the outputs: for
+        a caller that owns the loop (the lifecycle does the same in deactivate and finalize)."""
+        self._rest()
+        self._summarised = False
+        self._summarise()
+        self.health.update(state="fault" if self.fault else "finalized")
+        self.health.maybe_publish(force=True)
+
+    def _rest(self) -> None:
+        """Zero setpoints, then the client's close: both axes to IDLE (best effort), the link closed."""
+        if self._client is None or not self._client.is_open:
+            return
         with contextlib.suppress(Exception):
             for node in self.config.can.nodes:
-                self.client.set_velocity(node, 0.0)
+                self._client.set_velocity(node, 0.0)
         try:
-            self.client.close()
+            self._client.close()
         except Exception as exc:  # close is best effort; the controllers' watchdogs cover the rest
             self.last_error = f"close: {type(exc).__name__}: {exc}"
             log.warning("closing the CAN client failed", extra={"error": self.last_error})
+
+    def _summarise(self) -> None:
+        """The summary to the log, ``/sphere/event`` and ``/sphere/summary``, and the health file."""
+        if self._summarised or self._client is None:
+            return
+        self._summarised = True
         summary = self.summary()
         log.info("sphere stopped", extra=summary)
         if self.telemetry is not None:
             self.telemetry.log("/sphere/event", {"event": "stopped", **summary})
             self.telemetry.log("/sphere/summary", summary)
-        if self.health is not None:
-            self.health.update(state="fault" if self.fault else "finalized", **summary)
-            self.health.maybe_publish(force=True)
+        self.health.update(**summary)
 
     # --- the control step ----------------------------------------------------------------------
-    def step(self, tick: LoopTick | None = None) -> bool:
-        """One control cycle; returns False when the daemon should exit."""
+    def control_step(self, tick: LoopTick | None = None) -> bool:
+        """One control cycle; returns False when the daemon should exit.
+
+        It first sends the setpoints the previous cycle computed (Set_Input_Vel to both axes), so
+        the frames leave at the tick's start whatever this cycle's compute time; then it receives,
+        checks the link and the IMU, and computes the setpoints the next tick sends.
+        """
         now = self.clock.now()
+        with contextlib.suppress(BusSendError):  # a failed send: the stream retries, health judges the link
+            self.client.send_velocities(now, hold_off_s=self._hold_off_s)
         self.ticks += 1
         self.client.service(now)
         if self.fault is not None:  # holding after a fault: nothing is driven
-            self._publish(now)
             return self.config.safety.on_fault == "hold"
         try:
             keep_going = self._control(now)
         except ImuLostError as exc:
-            return self._fail(now, str(exc))
+            return self._fault(str(exc))
         except (CanMotorError, ValueError) as exc:
-            return self._fail(now, f"{type(exc).__name__}: {exc}")
+            return self._fault(f"{type(exc).__name__}: {exc}")
         self._bus_stats(now)
-        self._publish(now)
         return keep_going
 
     def _control(self, now: float) -> bool:
@@ -447,8 +589,7 @@ class SphereDaemon:
         if self._done_at is not None and cfg.safety.when_done != "hold":
             return True  # done, axes idle: nothing is driven
         health = self.client.health(now=now)
-        if not health.safe:
-            raise CanMotorError("; ".join(health.problems))
+        health.check()  # AxisLostError for a silent axis, CanMotorError for any other problem
         snap = self.imu.snapshot(now)
         if not snap.fresh(self.required, cfg.imu.max_age_s):
             ages = ", ".join(f"{n} {snap.age_s(n):.3f} s" for n in self.required)
@@ -474,7 +615,7 @@ class SphereDaemon:
         if t >= 0.0 and self._done_at is None and self._s >= self.path.length - DONE_TOLERANCE_M:
             self._done_at = now
             self._event("path done", s=self._s, cross_track_m=self._cross)
-            keep_going = self._finish()
+            keep_going = self._end_of_path()
             if cfg.safety.when_done != "hold":
                 return keep_going
         v_ball = 0.0 if self._done_at is not None else self._reference_speed(t)
@@ -493,11 +634,7 @@ class SphereDaemon:
         wheels = command.wheel_speeds_rev_s if moving else np.zeros(2)
         motors = [float(w) * cfg.drive.gear_ratio * d for w, d in zip(wheels, cfg.drive.motor_direction, strict=True)]
         for node, value in zip(cfg.can.nodes, motors, strict=True):
-            self.client.set_velocity(node, value)
-        # The tick sends the new setpoints at once (the loop's absolute deadlines give the stream
-        # its timing); the client's stream thread steps in only when a tick is half a period late.
-        with contextlib.suppress(BusSendError):  # a failed send: the stream retries, health judges the link
-            self.client.send_velocities(now, hold_off_s=0.5 / cfg.control.rate_hz)
+            self.client.set_velocity(node, value)  # sent at the next tick's start
         self.last_command = command
         if moving:
             self._cross_sq += self._cross**2
@@ -526,7 +663,7 @@ class SphereDaemon:
             scale = min(scale, max(MIN_END_SPEED_FRACTION, math.sqrt(max(remaining, 0.0) / stop_distance)))
         return v * scale
 
-    def _finish(self) -> bool:
+    def _end_of_path(self) -> bool:
         """The path's end: ``hold`` keeps the axes armed at zero speed, ``idle`` and ``exit`` idle them."""
         mode = self.config.safety.when_done
         if mode == "hold":
@@ -538,8 +675,9 @@ class SphereDaemon:
         self._set_phase("done, axes idle")
         return mode != "exit"
 
-    def _fail(self, now: float, reason: str) -> bool:
-        """A fault: both axes to IDLE (best effort), logged; returns whether to keep running."""
+    def _fault(self, reason: str) -> bool:
+        """A fault: both axes to IDLE (best effort), logged; returns whether to keep running
+        (``safety.on_fault = "hold"``: the daemon stays up, health "safe")."""
         self.fault = reason
         self.last_error = reason
         log.error("fault: bringing both axes to IDLE", extra={"error": reason})
@@ -549,8 +687,11 @@ class SphereDaemon:
             log.warning("IDLE not confirmed (the controllers' watchdogs disarm the axes)", extra={"error": str(exc)})
         self._event("fault", error=reason)
         self._set_phase("fault: axes idle")
-        self._publish(now)
-        return self.config.safety.on_fault == "hold"
+        if self.config.safety.on_fault != "hold":
+            return False  # step() raises SphereFaultError: health "fault", exit code 3
+        self.set_safe(reason)
+        self.publish_health(force=True)
+        return True
 
     # --- reporting ---------------------------------------------------------------------------
     def cpu_percent(self) -> float | None:
@@ -624,101 +765,16 @@ class SphereDaemon:
             "saturation_scale": command.saturation_scale,
         }, t=wall)
 
-    def _publish(self, now: float) -> None:
-        if self.health is None:
-            return
-        state = "fault" if self.fault else "active"
-        self.health.update(
-            state=state, phase=self.phase, last_error=self.last_error,
-            path_progress_m=round(self._s, 3), cross_track_m=round(self._cross, 4),
-            cpu_percent=self.cpu_percent(),
-        )
-        if self.health.maybe_publish() is not None and self.loop_stats is not None:
-            self.health.update(loop=self.loop_stats.summary())
-
 
 def run(config: SphereConfig, clock: Clock | None = None) -> int:
     """Run the daemon until SIGINT/SIGTERM (or the path's end with ``when_done = "exit"``); the exit codes
     of the module docstring."""
-    clock = clock or WallClock()
-    try:
-        for path in (config.output.telemetry, config.output.health):
-            if path is not None:
-                path.parent.mkdir(parents=True, exist_ok=True)
-        telemetry = TelemetryWriter(config.output.telemetry) if config.output.telemetry else None
-    except OSError as exc:
-        log.error("cannot write the daemon's outputs", extra={"error": str(exc)})
-        return 2
-    health = HealthReporter(config.output.health, period=config.output.health_period_s, clock=clock)
-    # Before any thread starts: the client's stream and receive threads inherit the policy. The
-    # stream thread must get the interpreter within 1 ms of its deadline even while the control
-    # step runs (the default switch interval, 5 ms, would delay a Set_Input_Vel by up to that).
-    sys.setswitchinterval(0.001)
-    status = apply_realtime(config.realtime)
-    log.info("real-time scheduling", extra={"realtime": status.as_dict()})
-    health.update(state="configuring", realtime=status.summary())
-    health.maybe_publish(force=True)
-    try:
-        client, receiver = open_client(config, clock)
-    except BusOpenError as exc:
-        log.error("CAN bus unavailable", extra={"error": str(exc)})
-        health.update(state="fault", last_error=str(exc))
-        health.maybe_publish(force=True)
-        if telemetry is not None:
-            telemetry.close()
-        return 3
-    daemon = SphereDaemon(config, client, receiver, clock, telemetry, health)
-    loop = FixedRateLoop(config.control.rate_hz, clock, daemon.step, name="sphere-control")
-    daemon.loop_stats = loop.stats
-
-    def _on_signal(signum: int, _frame: FrameType | None) -> None:
-        log.info("signal received; stopping", extra={"signal": signal.Signals(signum).name})
-        daemon.stop_requested = True
-        loop.stop()
-
-    previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
-    code = 0
-    try:
-        daemon.start()
-        # Everything built so far (codecs, DBC databases, configuration) stays: out of the
-        # collector's sight, a full collection no longer walks it and stalls a tick by tens of ms.
-        gc.collect()
-        gc.freeze()
-        if not daemon.stop_requested:
-            log.info("running", extra={"trajectory": config.trajectory.kind, "rate_hz": config.control.rate_hz,
-                                       "motion": config.control.motion, "balance": config.control.balance})
-            loop.run()
-        if daemon.fault is not None:
-            code = 3
-    except ImuLostError as exc:
-        code = 0 if daemon.stop_requested else 3
-        daemon.last_error = str(exc)
-        log.error("IMU unavailable", extra={"error": str(exc)})
-    except (NodeNotFoundError, BringUpError) as exc:
-        code = 3
-        daemon.fault = daemon.last_error = f"{type(exc).__name__}: {exc}"
-        log.error("motor controllers unavailable", extra={"error": daemon.last_error})
-    except CanMotorError as exc:
-        code = 3
-        daemon.fault = daemon.last_error = f"{type(exc).__name__}: {exc}"
-        log.error("CAN link failed", extra={"error": daemon.last_error})
-    except Exception:
-        log.exception("control failed; bringing both axes to IDLE")
-        daemon.last_error = "unexpected exception (see the log)"
-        code = 1
-    finally:
-        daemon.shutdown()
-        if telemetry is not None:
-            telemetry.log("/sphere/loop", loop.stats.summary())
-            telemetry.close()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    return code
+    return SphereDaemon(config, clock=clock).run()
 
 
 def main(config_path: str | Path, *, log_format: str = "json", log_level: str = "INFO") -> int:
     """Entry point of ``jetbridge daemon sphere --config FILE``."""
-    return daemon_main(config_path, SphereConfig, run, "jetbridge.sphere", log_format=log_format, log_level=log_level)
+    return SphereDaemon.main(config_path, log_format=log_format, log_level=log_level)
 
 
 if __name__ == "__main__":
