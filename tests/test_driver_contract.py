@@ -93,7 +93,18 @@ def _canmotor() -> Contract:
                     lambda c: c.request(0, "Get_Error"), _virtual_can)  # type: ignore[attr-defined]
 
 
-CONTRACTS = [_opencr(), _mavlink(), _canmotor()]
+def _lidar() -> Contract:
+    from drivers.lidar import errors as lidar_errors
+    from drivers.lidar.client import RplidarClient
+
+    def make(endpoint: str | None) -> DriverClient:
+        return RplidarClient(endpoint or "/dev/jetbridge-no-such-port", timeout_s=0.05)
+
+    return Contract("lidar", lidar_errors, lidar_errors.LidarPortLostError, make, lambda c: c.get_info(),  # type: ignore[attr-defined]
+                    _pty)
+
+
+CONTRACTS = [_opencr(), _mavlink(), _canmotor(), _lidar()]
 
 
 @pytest.fixture(params=CONTRACTS, ids=lambda c: c.name)
