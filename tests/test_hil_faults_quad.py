@@ -243,3 +243,15 @@ def test_partition_in_every_phase_of_takeoff_land_ends_landed_exit_5(tmp_path: P
     assert cell.passed, (phase, cell.failures())
     figures = {f.name: f.value for f in cell.figures}
     assert figures["daemon_exit_code"] == 5 and figures["landed_and_disarmed"] == 1.0
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_partition_during_the_landing_ends_landed_exit_0(tmp_path: Path) -> None:
+    """The autopilot had the land command before the link went: it lands on its own; the daemon,
+    seeing it landed and disarmed once the link is back, ends the mission as planned."""
+    _spec, cell = _run(tmp_path, "takeoff-land", "udp-partition", {"start_s": 7.5, "duration_s": 2.0})
+    assert cell.passed, cell.failures()
+    figures = {f.name: f for f in cell.figures}
+    assert figures["daemon_exit_code"].value == 0 and figures["landed_and_disarmed"].value == 1.0
+    assert not figures["daemon_land_after_link_return"].judged

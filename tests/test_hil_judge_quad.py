@@ -267,3 +267,6 @@ def test_expected_exit_codes() -> None:
     assert code("takeoff-land", "autopilot-silent") == 5
     assert code("square", "stuck") == 7
     assert code("failsafe", "none") is None
+    # the link lost after the autopilot took the land command: the landing goes on, the mission ends as planned
+    landing = SimpleNamespace(spec=SimpleNamespace(scenario="takeoff-land", plan=fault_plan("quad", "udp-partition")))
+    assert H.expected_exit_code(landing, landing_before_loss=True) == 0

@@ -500,13 +500,16 @@ class QuadHarness(RobotHarness):
             run.exit_codes["simulator"] = run.sim.terminate(10.0)
 
     # ---- the judge
-    def expected_exit_code(self, run: CellRun) -> int | None:
+    def expected_exit_code(self, run: CellRun, landing_before_loss: bool = False) -> int | None:
+        """The exit code the scenario and fault call for; ``landing_before_loss``: the autopilot had
+        the land command before the link was lost, so the landing went on and the mission ended as
+        planned (0)."""
         kinds = run.spec.plan.kinds
         if run.spec.scenario == "failsafe":
             return None
         if "body_stuck" in kinds:
             return EXIT_TAKEOFF_FAILED
-        if kinds & LOST_LINK:
+        if kinds & LOST_LINK and not landing_before_loss:
             return EXIT_CONTROL_LOST
         return EXIT_OK
 
@@ -529,6 +532,7 @@ class QuadHarness(RobotHarness):
                    "contact with the world in flight"),
         ]
         lost_link = bool(kinds & LOST_LINK)
+        landing_before_loss = lost_link and self.landing_before_loss(rec, windows)
         if scenario == "failsafe":
             figures += self.judge_failsafe(rec, p)
         else:
@@ -536,16 +540,26 @@ class QuadHarness(RobotHarness):
                 figures += self.judge_unsigned(rec, run.extra.get("probe", {}))
             figures += self.judge_flight(run, rec, p, windows)
             if lost_link:
-                figures += self.judge_lost_link(rec, p, windows, kinds)
+                figures += self.judge_lost_link(rec, p, windows, kinds, landing_before_loss)
             elif kinds & UDP_FAULTS:
                 figures += judge_setpoint_stream(rec, windows, p)
             else:
                 figures += self.judge_stream(rec, p)
         if run.spec.plan.windows:
             figures += self.judge_windows(run, windows)
-        figures += exit_code_figures(run, self.expected_exit_code(run))
+        figures += exit_code_figures(run, self.expected_exit_code(run, landing_before_loss))
         figures += self.daemon_figures(run)
         return figures
+
+    @staticmethod
+    def landing_before_loss(rec: Record, windows: list[dict[str, Any]]) -> bool:
+        """True when the autopilot had accepted the land command before the lost-link window began
+        (its own record): from then on the landing is the autopilot's and needs nothing more."""
+        window = next((w for w in windows if w["kind"] in LOST_LINK), None)
+        if window is None:
+            return False
+        t_land = rec.first_command(MAV_CMD_NAV_LAND, rec.scenario_start or -math.inf)
+        return t_land is not None and t_land < float(window["start_wall"])
 
     def origin(self, rec: Record, p: QuadParams) -> tuple[Pose | None, float | None, list[Figure]]:
         """The plan's origin (the first setpoint applied in OFFBOARD), when OFFBOARD began, and its checks."""
@@ -732,9 +746,10 @@ class QuadHarness(RobotHarness):
         ]
 
     def judge_lost_link(self, rec: Record, p: QuadParams, windows: list[dict[str, Any]],
-                        kinds: frozenset[str]) -> list[Figure]:
+                        kinds: frozenset[str], landing_before_loss: bool = False) -> list[Figure]:
         """A lost link in flight: the autopilot's failsafe (in OFFBOARD), nothing taken back, the
-        daemon's landing command once the link is back, the stream stopped and not resumed."""
+        daemon's landing command once the link is back (not needed when the autopilot was already
+        landing: ``landing_before_loss``), the stream stopped and not resumed."""
         window = next((w for w in windows if w["kind"] in LOST_LINK), None)
         if window is None:
             return [Figure("lost_link_window", None, "", 1.0, ">=", "the window never started")]
@@ -750,6 +765,7 @@ class QuadHarness(RobotHarness):
         safe = [r.t for r in rec.commands if r.t >= end and r.payload["command"] in (MAV_CMD_NAV_LAND,
                                                                                      MAV_CMD_COMPONENT_ARM_DISARM)]
         landed_by_window_end = bool(rec.truth[rec.at(end)]["landed"]) and not rec.truth[rec.at(end)]["armed"]
+        no_land_needed = landed_by_window_end or landing_before_loss
         figures = [
             Figure("failsafes_before_fault", float(sum(1 for r in rec.failsafes if r.t < start)), "", 0.0, "<=",
                    "no failsafe before the link was lost"),
@@ -757,10 +773,11 @@ class QuadHarness(RobotHarness):
                    "OFFBOARD entered again after the link was lost (control taken back)"),
             Figure("setpoints_applied_after_loss", float(applied_after), "", 0.0, "<=",
                    "setpoints the autopilot flew after its failsafe or the link's return"),
-            Figure("daemon_land_after_link_return", None if landed_by_window_end else
+            Figure("daemon_land_after_link_return", None if no_land_needed else
                    (safe[0] - end if safe else None), "s",
-                   None if landed_by_window_end else p.link_return_reaction_s, "<=",
-                   "link back → the daemon's land/disarm command reaches the autopilot"),
+                   None if no_land_needed else p.link_return_reaction_s, "<=",
+                   "link back → the daemon's land/disarm command reaches the autopilot (not judged when "
+                   "the vehicle had landed, or was landing on the autopilot's land command, before)"),
         ]
         if in_offboard:
             latency = None if first is None else first.payload["seconds_after_last_setpoint"]
