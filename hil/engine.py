@@ -44,6 +44,7 @@ from hil.process import (
     ManagedProcess,
     ProcessFailedError,
     check_alive,
+    process_cpu_seconds,
     read_json,
     stop_all,
     wait_for_endpoints,
@@ -440,10 +441,18 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
         harness.wait_active(run)
         progress(f"[{spec.name}] daemon active" + ("" if spec.control == "none" else f" (control: {spec.control})"))
         harness.start_scenario(run)
+        cpu0, wall0 = process_cpu_seconds(run.daemon.pid), time.monotonic()
         harness.run_scenario(run)
+        cpu1, wall1 = process_cpu_seconds(run.daemon.pid), time.monotonic()
         harness.stop(run)
         _stop_loads(run)
         result.figures = harness.judge(run)
+        if not any(f.name == "daemon_cpu_measured" for f in result.figures):
+            result.figures.append(Figure(
+                "daemon_cpu_measured", None if cpu0 is None or cpu1 is None or wall1 <= wall0
+                else 100.0 * (cpu1 - cpu0) / (wall1 - wall0), "% of one core",
+                description="the daemon process's CPU time over the scenario / its wall time (the harness's "
+                "measure from /proc)"))
         if spec.host_plan.windows:
             from hil.cpu_load import cpu_load_figures
 

@@ -110,6 +110,18 @@ def wait_for_endpoints(path: Path, proc: ManagedProcess, timeout: float) -> dict
     raise ProcessFailedError(f"{proc.name} wrote no endpoints within {timeout:.0f} s:\n{proc.log_tail()}")
 
 
+def process_cpu_seconds(pid: int | None) -> float | None:
+    """User + system CPU time (s) of process ``pid`` (all its threads), from ``/proc``; None when
+    it is gone or there is no procfs."""
+    if pid is None:
+        return None
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def read_json(path: Path) -> dict:
     """The JSON object in ``path``, or {} while it is absent or being replaced."""
     try:

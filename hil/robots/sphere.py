@@ -62,7 +62,7 @@ from faults.catalogue import fault_plan
 from faults.plans import FaultPlan
 from hil.engine import CellRun, CellSpecError, RobotHarness
 from hil.judging import command_period_figures, period_errors_ms
-from hil.process import ProcessFailedError, read_json
+from hil.process import ProcessFailedError, process_cpu_seconds, read_json
 from hil.report import Figure
 from onboard.control.sphere_paths import ReferencePath, make_path
 from onboard.daemons.sphere import (
@@ -553,15 +553,6 @@ def daemon_figures(daemon: Mapping[str, list], health: Mapping[str, Any], truth:
 
 
 # ------------------------------------------------------------------------------------------ the harness
-def _cpu_seconds(pid: int) -> float | None:
-    """User + system CPU (s) of process ``pid`` and its reaped children, from /proc."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-    return sum(int(v) for v in fields[11:15]) / os.sysconf("SC_CLK_TCK")
-
-
 class SphereHarness(RobotHarness):
     """The spherical robot under :func:`hil.engine.run_cell` (see the module docstring)."""
 
@@ -661,7 +652,7 @@ class SphereHarness(RobotHarness):
     def run_scenario(self, run: CellRun) -> None:
         d, p = definition(run.spec.scenario, run.params), run.params
         assert run.t_start is not None and run.daemon is not None
-        run.extra["cpu0"] = (_cpu_seconds(run.daemon.pid), time.monotonic())
+        run.extra["cpu0"] = (process_cpu_seconds(run.daemon.pid), time.monotonic())
         if d.kill:
             self._wait(run, run.t_start + p.kill_after_s)
             self._note_cpu(run)
@@ -683,7 +674,7 @@ class SphereHarness(RobotHarness):
 
     def _note_cpu(self, run: CellRun) -> None:
         cpu0, t0 = run.extra.get("cpu0", (None, None))
-        cpu1 = _cpu_seconds(run.daemon.pid) if run.daemon is not None else None
+        cpu1 = process_cpu_seconds(run.daemon.pid) if run.daemon is not None else None
         if cpu0 is not None and cpu1 is not None and t0 is not None and time.monotonic() > t0:
             run.extra["daemon_cpu_percent"] = 100.0 * (cpu1 - cpu0) / (time.monotonic() - t0)
 
@@ -705,13 +696,9 @@ class SphereHarness(RobotHarness):
             (run.out_dir / "relay.json").write_text(json.dumps(relay_stats, indent=1, default=str))
         figures = judge_records(sim, run.spec.scenario, run.params, run.spec.plan, run.exit_codes,
                                 run.extra.get("kill_wall"), relay_stats, run.extra.get("stop_wall"))
-        if "cpu_load" in run.spec.plan.kinds:
-            from hil.cpu_load import cpu_load_figures
-
-            figures += cpu_load_figures(run.out_dir)  # the load ran (a load that did not fails the cell)
-        figures.append(Figure("daemon_cpu_percent", run.extra.get("daemon_cpu_percent"), "%",
-                              description="the daemon process's CPU over the run (the harness's /proc reading, "
-                              "100 % = one core)"))
+        figures.append(Figure("daemon_cpu_measured", run.extra.get("daemon_cpu_percent"), "% of one core",
+                              description="the daemon process's CPU over the run until it stopped or was killed "
+                              "(the harness's /proc reading)"))
         figures += daemon_figures(run.daemon_topics(), read_json(run.health_path),
                                   sim.get("/sim/sphere/ground_truth", []), scenario_start(sim))
         return figures

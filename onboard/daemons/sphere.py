@@ -72,7 +72,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from core.clock import Clock
+from core.clock import Clock, WallClock
 from core.logging import get_logger
 from drivers.canmotor import imu as imu_codec
 from drivers.canmotor.client import CanMotorClient, open_bus
@@ -247,6 +247,10 @@ class ControlConfig:
     start_delay_s: float = bounded(0.5, ge=0.0, le=60.0, doc="hold at rest after bring-up (s)")
     ramp_s: float = bounded(2.0, ge=0.0, le=30.0, doc="reference speed ramp at the start (s)")
     stop_s: float = bounded(1.5, ge=0.0, le=30.0, doc="reference speed ramp down before the end (s)")
+    send_yield_s: float = bounded(
+        0.0002, ge=0.0, le=0.002,
+        doc="sleep after sending a tick's frames (s, wall time only): the kernel's tty worker hands them to "
+            "the adapter before the step computes")
 
 
 @dataclass(frozen=True)
@@ -381,6 +385,8 @@ class SphereDaemon(LifecycleDaemon[SphereConfig]):
         self.ticks = 0
         #: The stream thread sends on its own only when a tick is this late (s): half a period.
         self._hold_off_s = 0.5 / config.control.rate_hz
+        #: The pause after each tick's send (s); only in wall time (a simulated clock has no kernel workers).
+        self._send_yield_s = config.control.send_yield_s if isinstance(self.clock, WallClock) else 0.0
         self._t_start: float | None = None
         self._s = 0.0
         self._cross = 0.0
@@ -571,6 +577,10 @@ class SphereDaemon(LifecycleDaemon[SphereConfig]):
         now = self.clock.now()
         with contextlib.suppress(BusSendError):  # a failed send: the stream retries, health judges the link
             self.client.send_velocities(now, hold_off_s=self._hold_off_s)
+        if self._send_yield_s > 0.0:
+            # A serial adapter's bytes leave through a kernel worker of ordinary priority; computing
+            # straight on at SCHED_FIFO holds it off on this core (up to the step's length, 2-3 ms).
+            time.sleep(self._send_yield_s)
         self.ticks += 1
         self.client.service(now)
         if self.fault is not None:  # holding after a fault: nothing is driven
