@@ -30,6 +30,16 @@ deactivate and finalize still run, and :meth:`on_error` gives the exit code (def
 a :class:`LifecycleError`, 2 for an OSError of the outputs, 1 for anything else, logged with its
 traceback). A clean stop exits 0. The health fields of :meth:`health_fields` (and the loop's
 statistics under ``loop``) are published every ``output.health_period_s`` s and at each transition.
+
+Under systemd (``Type=notify``, ``$NOTIFY_SOCKET``; :mod:`onboard.runtime.sdnotify`) the scaffold
+tells the manager how it stands: ``STATUS=`` with the state at each change (with the reason of
+"safe" and the error of "fault"), ``READY=1`` on entering "active", ``STOPPING=1`` before
+``on_deactivate`` runs (the manager's watchdog stops; ``TimeoutStopSec=`` bounds the rest). With
+``WatchdogSec=`` (``$WATCHDOG_USEC``) the loop pings ``WATCHDOG=1`` itself, after a step has
+returned and at most every half period, so a step that stalls stops the pings and the manager
+kills the daemon, even though its process and threads are alive. A step that runs its own long
+timed loop (a mission phase) calls :meth:`LifecycleDaemon.watchdog_alive` in it. Without
+``$NOTIFY_SOCKET`` none of this costs anything.
 """
 
 from __future__ import annotations
@@ -50,6 +60,7 @@ from onboard.runtime.daemon import OutputConfig, daemon_main
 from onboard.runtime.health import HealthReporter, HealthState
 from onboard.runtime.loop import FixedRateLoop, LoopTick
 from onboard.runtime.realtime import RealtimeConfig, RealtimeStatus, apply_realtime
+from onboard.runtime.sdnotify import Notifier, Watchdog
 from onboard.runtime.telemetry import TelemetryWriter
 
 __all__ = ["LifecycleDaemon", "LifecycleError", "OutputConfig", "Phase"]
@@ -93,6 +104,10 @@ class LifecycleDaemon(Generic[ConfigT]):
         self.stop_requested = False
         self.last_error: str | None = None
         self.state: HealthState = "configuring"
+        self.notifier: Notifier = Notifier(env={})  # the service manager's, set by run() from the environment
+        self.watchdog: Watchdog | None = None
+        self._notified_status: str | None = None
+        self._ready_sent = False
 
     # ------------------------------------------------------------------------------ the hooks
     def loop_rate_hz(self) -> float | None:
@@ -157,6 +172,14 @@ class LifecycleDaemon(Generic[ConfigT]):
         """Back to "active" after ``set_safe``."""
         self._set_state("active", safe_reason=None)
 
+    def watchdog_alive(self) -> None:
+        """Tell the service manager's watchdog the daemon progresses (sent at most every half
+        period; one clock read otherwise, nothing without a watchdog). The scaffold calls it after
+        every step; a step that runs its own long timed loop calls it in each of its periods."""
+        watchdog = self.watchdog
+        if watchdog is not None:
+            watchdog.alive()
+
     def publish_health(self, *, force: bool = False) -> None:
         """Publish the health file now if due (or ``force``), with :meth:`health_fields`."""
         if not (force or self.health.due()):
@@ -173,6 +196,7 @@ class LifecycleDaemon(Generic[ConfigT]):
     def run(self) -> int:
         """Drive the lifecycle to its end; the exit code (0: stopped cleanly)."""
         previous = self._install_signals()
+        self._open_notifier()
         code, final = 0, "finalized"
         activated = False
         phase: Phase = "configure"
@@ -200,10 +224,12 @@ class LifecycleDaemon(Generic[ConfigT]):
             if activated:
                 if final != "fault":
                     self._transition("deactivating")
+                self._notify("STOPPING=1")
                 code, final = self._guarded(self.on_deactivate, "deactivate", code, final)
             code, final = self._guarded(self.on_finalize, "finalize", code, final)
         finally:
             self._finish(final)  # type: ignore[arg-type]
+            self._close_notifier()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
         return code
@@ -237,6 +263,7 @@ class LifecycleDaemon(Generic[ConfigT]):
         changed = state != self.state
         self.state = state
         self.health.update(state=state, **fields)
+        self._notify_state(state, fields)
         if changed and self.telemetry is not None:
             self.telemetry.log(f"/{self.name}/lifecycle", {"state": state, **{k: v for k, v in fields.items()
                                                                              if v is not None}})
@@ -260,11 +287,13 @@ class LifecycleDaemon(Generic[ConfigT]):
             while not self.stop_requested:
                 if self.step(None) is False:
                     break
+                self.watchdog_alive()
                 self.publish_health()
             return
 
         def body(tick: LoopTick) -> bool | None:
             keep_going = self.step(tick)
+            self.watchdog_alive()
             self.publish_health()
             return keep_going
 
@@ -310,3 +339,41 @@ class LifecycleDaemon(Generic[ConfigT]):
             if self.telemetry is not None:
                 self.telemetry.close()
                 self.telemetry = None
+
+    # ------------------------------------------------------------------------------ the service manager
+    def _open_notifier(self) -> None:
+        """The service manager's socket and watchdog from the environment (none: no-ops)."""
+        self.notifier = Notifier()
+        self.watchdog = None
+        self._notified_status, self._ready_sent = None, False
+        if self.notifier.enabled:
+            self._notify_state(self.state, {})
+
+    def _close_notifier(self) -> None:
+        self.watchdog = None
+        self.notifier.close()
+
+    def _notify(self, *fields: str) -> None:
+        if self.notifier.enabled:
+            self.notifier.notify(*fields)
+
+    def _notify_state(self, state: HealthState, fields: dict[str, Any]) -> None:
+        """STATUS= on a change of what it says; READY=1 (and the watchdog) on the first "active"."""
+        if not self.notifier.enabled:
+            return
+        status = state
+        if state == "safe" and fields.get("safe_reason"):
+            status = f"safe: {fields['safe_reason']}"
+        elif state == "fault" and self.last_error:
+            status = f"fault: {self.last_error}"
+        message = [f"STATUS={status}"]
+        if state == "active" and not self._ready_sent:
+            self._ready_sent = True
+            self.watchdog = Watchdog.from_environment(self.notifier)
+            message = ["READY=1", *message] + (["WATCHDOG=1"] if self.watchdog is not None else [])
+            if self.watchdog is not None:
+                self.watchdog.restart()
+        elif status == self._notified_status:
+            return
+        self._notified_status = status
+        self.notifier.notify(*message)

@@ -1,0 +1,1 @@
+"""Package data of `jetbridge deploy` (onboard.commands.deploy)."""
