@@ -101,6 +101,10 @@ CATALOGUE: tuple[CatalogueFault, ...] = (
        (_STUCK,), 2.0),
     _f("mwor", "cpu-load", "SegNet and lane inference at full rate in other processes, the whole cell",
        (_CPU_LOAD,)),
+    _f("mwor", "lidar-unplug", "the LiDAR's USB cable unplugged 3 s mid-run, then replugged under the same name",
+       (("lidar_unplug", {}),), 15.0, 3.0),
+    _f("mwor", "lidar-garbage", "bursts of 64 random bytes in the LiDAR's stream every 0.5 s for 10 s",
+       (("lidar_garbage", {"bytes": 64.0, "period_s": 0.5}),), 10.0, 10.0),
     # ---- quadrotor: MAVLink 2 over UDP (UDP relay), the simulated autopilot
     _f("quad", "udp-partition", "MAVLink link partitioned both ways for 2 s in flight",
        (("partition", {}),), 2.0, 2.0, ("direction",)),

@@ -26,7 +26,9 @@ LINK_FAULTS = frozenset({
 })
 DEVICE_FAULTS = frozenset({"device_silent", "motor_error", "sensor_stuck", "sensor_noisy",
                            # the robot's body held in place while everything else runs
-                           "body_stuck"})
+                           "body_stuck",
+                           # the MWOR's LiDAR: its USB cable out, line noise in its stream
+                           "lidar_unplug", "lidar_garbage"})
 HOST_FAULTS = frozenset({"cpu_load"})
 FAULT_KINDS = LINK_FAULTS | DEVICE_FAULTS | HOST_FAULTS
 

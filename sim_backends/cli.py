@@ -26,18 +26,27 @@ if importlib.util.find_spec("pybullet") is None:  # the `sim` extra is not insta
 
 
 def _run_mwor(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from core.jsonutil import write_json_atomic
     from core.logging import setup_logging
-    from sim_backends.mwor_sim import MworSimulator
+    from sim_backends.mwor_sim import MworSimConfig, MworSimulator, default_lidar_config
 
     setup_logging(args.log_level, fmt=args.log_format)
     log = logging.getLogger("jetbridge.sim.mwor")
     try:
         plan = load_fault_plan(args.fault_plan)
+        config = MworSimConfig()
+        if args.world != "floor":
+            lidar = None
+            if not args.no_lidar:
+                lidar = default_lidar_config()
+                lidar = replace(lidar, device=replace(lidar.device, scan_rate_hz=args.lidar_rate))
+            config = MworSimConfig(indoor_world=args.world, start_index=args.start_index, lidar=lidar)
     except ValueError as exc:
         log.error(str(exc))
         return 2
-    sim = MworSimulator(record=args.record, link=args.link, fault_plan=plan)
+    sim = MworSimulator(config, record=args.record, link=args.link, fault_plan=plan, lidar_link=args.lidar_link)
 
     def _on_signal(signum: int, _frame: FrameType | None) -> None:
         sim.stop()
@@ -50,6 +59,11 @@ def _run_mwor(args: argparse.Namespace) -> int:
         sim.check_answers()
         endpoints = {"opencr": sim.serial_path, "robot": "mwor", "protocol": "dynamixel-2.0",
                      "device_id": 200, "baudrate": 1_000_000}
+        if sim.built is not None:
+            endpoints["world"] = sim.built.world.name
+            endpoints["start_pose"] = list(sim.built.start_poses[args.start_index])
+        if sim.lidar_path is not None:
+            endpoints["lidar"] = sim.lidar_path
         if args.endpoints is not None:
             write_json_atomic(args.endpoints, endpoints)
         log.info("simulated OpenCR ready", extra=endpoints)
@@ -156,6 +170,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                       help="also make PATH a symlink to the pty (a stable name, like /dev/serial/by-id/…); "
                       "the endpoints file then names PATH")
     mwor.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until signalled)")
+    mwor.add_argument("--world", choices=("floor", "office", "corridor", "room"), default="floor",
+                      help="floor: the empty floor (default); office, corridor, room: an indoor world with its "
+                      "ground-truth grid and a simulated RPLIDAR A1 on its own pty (endpoints key \"lidar\")")
+    mwor.add_argument("--start-index", type=int, default=0, metavar="I",
+                      help="start at the indoor world's I-th start pose (default 0)")
+    mwor.add_argument("--lidar-rate", type=float, default=5.5, metavar="HZ",
+                      help="the simulated LiDAR's revolutions per second, 1..20 (default 5.5, the A1's: 364 "
+                      "samples a revolution at 2000 samples/s)")
+    mwor.add_argument("--lidar-link", type=Path, metavar="PATH",
+                      help="also make PATH a symlink to the LiDAR's pty (kept across an unplug); the endpoints "
+                      "file then names PATH")
+    mwor.add_argument("--no-lidar", action="store_true", help="an indoor world without the LiDAR")
     add_fault_arguments(mwor)
     mwor.add_argument("--log-format", choices=("json", "text"), default="json")
     mwor.add_argument("--log-level", default="INFO")

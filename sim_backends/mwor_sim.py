@@ -7,11 +7,22 @@ the device's own record of what it received and applied go to an MCAP file (``--
 which the HIL harness judges a run by.
 
 Device faults (``fault_plan``, a ``faults.plans.FaultPlan``; see :class:`DeviceFaultSchedule` for
-its time origin): ``device_silent`` — the board's serial side hangs for the window: it reads and
-answers nothing (the firmware's tick keeps running, so its 500 ms heartbeat rule stops the
+its time origin): ``lidar_unplug`` — the LiDAR's USB cable is out for the window (its pty closes,
+the stable link goes; it comes back idle, motor off); ``lidar_garbage`` — bursts of random bytes in
+the LiDAR's stream (``bytes`` every ``period_s``); ``device_silent`` — the board's serial side hangs
+for the window: it reads and answers nothing (the firmware's tick keeps running, so its 500 ms heartbeat rule stops the
 wheels); ``body_stuck`` — the base is pinned where it stands for the window (an immovable obstacle:
 :meth:`MecanumWorld.hold_in_place`), while the wheels, odometry and firmware keep running. Each
 window's start and end go to ``/sim/fault`` in the record.
+
+Indoor world and LiDAR (``MworSimConfig.indoor_world``, ``jetbridge sim mwor --world NAME``): the
+base starts at the world's start pose (``start_index``), the world's static bodies
+(:func:`sim_backends.indoor_worlds.build_world`) join its pybullet client, and a simulated RPLIDAR A1
+(:class:`sim_backends.lidar.SimulatedRplidar`, ``lidar``) serves its own pty, ticked on the physics
+thread at every firmware tick (pybullet is only ever called from that thread). The record then also
+carries ``/sim/world`` once (the world's name, start pose and its ground-truth occupancy grid: shape,
+resolution, origin and the occupied cells as a packed bit string, base64) and ``/sim/lidar`` once a
+second (the device's counters). Without ``indoor_world`` the world is the empty floor of before.
 
 The scenario's start (the plan's t = 0, SIGUSR1 from the harness or ``--fault-epoch``) is recorded
 once on ``/sim/scenario`` (``{"event": "start"}`` at that moment's wall time), whether or not the plan
@@ -20,6 +31,8 @@ has windows: the judge's fallback origin for the reference trajectory.
 
 from __future__ import annotations
 
+import base64
+import contextlib
 import gc
 import logging
 import os
@@ -27,10 +40,11 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import numpy as np
 import serial
 
 from faults.clock import DeviceFaultSchedule
@@ -39,10 +53,13 @@ from onboard.runtime.telemetry import TelemetryWriter
 from sim_backends.mecanum_world import MecanumWorld, MecanumWorldConfig
 from sim_backends.opencr.device import SimulatedOpenCR
 from sim_backends.opencr.protocol2 import build_packet
+from sim_backends.plant import Pose2D
 from sim_backends.transport.pty import PtySerialEndpoint
 
 if TYPE_CHECKING:
     from core.clock import SimClock
+    from sim_backends.indoor_worlds import BuiltWorld
+    from sim_backends.lidar import SimLidarConfig, SimulatedRplidar
 
 log = logging.getLogger("jetbridge.sim.mwor")
 
@@ -61,6 +78,60 @@ class MworSimConfig:
     chunk_s: float = 0.004
     record_rate_hz: float = 100.0
     gil_switch_interval_s: float = 2e-4
+    #: an indoor world of :mod:`sim_backends.indoor_worlds` (office, corridor, room), or None: the empty floor
+    indoor_world: str | None = None
+    #: which of the world's start poses the base starts at
+    start_index: int = 0
+    #: the simulated RPLIDAR (used with an indoor world; None: no LiDAR): :func:`default_lidar_config`
+    lidar: SimLidarConfig | None = None
+    #: counters of the LiDAR to the record every this many seconds
+    lidar_record_period_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.indoor_world is not None:
+            from sim_backends.indoor_worlds import get_world
+
+            starts = get_world(self.indoor_world).start_poses  # ValueError/KeyError: unknown world
+            if not 0 <= self.start_index < len(starts):
+                raise ValueError(f"world {self.indoor_world} has {len(starts)} start poses; "
+                                 f"start_index {self.start_index} is out of range")
+        elif self.lidar is not None:
+            raise ValueError("a simulated LiDAR needs an indoor world to measure (indoor_world)")
+
+
+def default_lidar_config() -> SimLidarConfig:
+    """The simulated A1 of the indoor worlds: 5.5 Hz (the A1's default) at 2000 samples/s (364 samples a
+    revolution), at the scan height of the worlds' ground truth (``DEFAULT_SCAN_HEIGHT``), the documented
+    noise. (At 10 Hz a revolution has 200 samples, 1.8° apart; the SLAM then under-estimates motion along
+    a long corridor by about 1 %: measured in the office's corridor, 16 m, perfect odometry.)"""
+    from sim_backends.indoor_worlds import DEFAULT_SCAN_HEIGHT
+    from sim_backends.lidar import SimLidarConfig
+    from sim_backends.lidar.device import RplidarDeviceConfig
+
+    return SimLidarConfig(device=RplidarDeviceConfig(scan_rate_hz=5.5), mount_z=DEFAULT_SCAN_HEIGHT)
+
+
+def grid_record(built: BuiltWorld) -> dict[str, object]:
+    """The ground-truth grid of ``built`` as a JSON-able record (occupied cells, the surface, and the surface
+    seen from the world's route (:func:`~sim_backends.indoor_worlds.visible_surface`), each packed row-major,
+    row 0 at the lowest y, base64), for the simulator's ``/sim/world``; :func:`grid_from_record` reads it back."""
+    from sim_backends.indoor_worlds import visible_surface
+
+    g = built.grid
+    return {"world": built.world.name, "shape": list(g.shape), "resolution": g.resolution,
+            "origin": list(g.origin), "scan_height": built.scan_height,
+            "occupied": base64.b64encode(np.packbits(g.occupied.reshape(-1))).decode("ascii"),
+            "surface": base64.b64encode(np.packbits(g.surface.reshape(-1))).decode("ascii"),
+            "visible": base64.b64encode(np.packbits(visible_surface(built).reshape(-1))).decode("ascii")}
+
+
+def grid_from_record(rec: dict[str, object], key: str = "occupied") -> np.ndarray:
+    """The boolean grid (rows, cols) ``key`` ("occupied", "surface" or "visible") of a :func:`grid_record`."""
+    rows, cols = (int(v) for v in rec["shape"])  # type: ignore[union-attr]
+    bits = np.unpackbits(np.frombuffer(base64.b64decode(str(rec[key])), dtype=np.uint8))
+    if bits.size < rows * cols:
+        raise ValueError(f"/sim/world {key}: {bits.size} bits for a {rows}×{cols} grid")
+    return bits[:rows * cols].astype(bool).reshape(rows, cols)
 
 
 class _MworRig:
@@ -71,14 +142,41 @@ class _MworRig:
     """
 
     def __init__(self, config: MworSimConfig | None, link: Path | None,
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        self.config = config or MworSimConfig()
-        self.world = MecanumWorld(self.config.world)
+                 clock: Callable[[], float] = time.monotonic, lidar_link: Path | None = None) -> None:
+        self.config = cfg = config or MworSimConfig()
+        self.built: BuiltWorld | None = None
+        self.lidar: SimulatedRplidar | None = None
+        self.lidar_busy_s = 0.0  # s spent in the LiDAR's ticks (ray casts included)
+        world_cfg = cfg.world
+        if cfg.indoor_world is not None:
+            from sim_backends.indoor_worlds import get_world
+
+            x, y, yaw = get_world(cfg.indoor_world).start_poses[cfg.start_index]
+            world_cfg = replace(world_cfg, start_pose=Pose2D(x, y, yaw))
+        self.world = MecanumWorld(world_cfg)
+        if cfg.indoor_world is not None:
+            from sim_backends.indoor_worlds import build_world
+
+            self.built = build_world(cfg.indoor_world, self.world.client_id)
+            if cfg.lidar is not None:
+                from sim_backends.lidar import SimulatedRplidar
+
+                self.lidar = SimulatedRplidar(self._lidar_pose, self.world.client_id, cfg.lidar,
+                                              reflectivity=self.built.reflectivity, clock=clock, link=lidar_link)
         self.device = SimulatedOpenCR(self.world, self.config.world.geometry)
         self._lock = threading.RLock()
         self._clock = clock
         self.link = link
         self.endpoint = self._new_endpoint()
+
+    def _lidar_pose(self) -> tuple[float, float, float]:
+        pose = self.world.pose()
+        return pose.x, pose.y, pose.theta
+
+    @property
+    def lidar_path(self) -> str | None:
+        """What a host opens for the LiDAR (its stable link when there is one), None without a LiDAR."""
+        return None if self.lidar is None else self.lidar.serial_path
 
     def _new_endpoint(self) -> PtySerialEndpoint:
         endpoint = PtySerialEndpoint(self.device.handle_bytes, lock=self._lock, clock=self._clock,
@@ -109,10 +207,20 @@ class _MworRig:
 
     def _start_rig(self, now: float) -> None:
         self.endpoint.start()
+        if self.lidar is not None:
+            self.lidar.start(thread=False)
         with self._lock:
             self.device.tick(now)
 
+    def _tick_lidar(self, now: float) -> None:
+        if self.lidar is not None:
+            c0 = time.perf_counter()
+            self.lidar.tick(now)
+            self.lidar_busy_s += time.perf_counter() - c0
+
     def _close_rig(self) -> None:
+        if self.lidar is not None:
+            self.lidar.close()
         self.endpoint.stop()
         if self.link is not None and self.link.is_symlink():
             self.link.unlink(missing_ok=True)
@@ -123,17 +231,24 @@ class MworSimulator(_MworRig):
     """``run()`` paces the physics in real time until ``stop()``; the firmware ticks on this thread."""
 
     def __init__(self, config: MworSimConfig | None = None, record: Path | None = None,
-                 link: Path | None = None, fault_plan: FaultPlan = NO_FAULT) -> None:
-        super().__init__(config, link)
+                 link: Path | None = None, fault_plan: FaultPlan = NO_FAULT, lidar_link: Path | None = None) -> None:
+        super().__init__(config, link, lidar_link=lidar_link)
         self.recorder = TelemetryWriter(record) if record is not None else None
-        self.faults = DeviceFaultSchedule(fault_plan, {"device_silent", "body_stuck"})
+        self.faults = DeviceFaultSchedule(fault_plan, {"device_silent", "body_stuck", "lidar_unplug", "lidar_garbage"})
+        self._garbage_rng = np.random.default_rng(fault_plan.seed)
+        self._next_garbage = 0.0
         self._stop = threading.Event()
         self._start_recorded = False
         self.busy_s = 0.0
         self.wall_s = 0.0
+        self._next_lidar_record = 0.0
 
     def start(self) -> None:
         self._start_rig(time.monotonic())
+        if self.recorder is not None and self.built is not None:
+            pose = self.world.pose()
+            self.recorder.log("/sim/world", {**grid_record(self.built), "start_pose": [pose.x, pose.y, pose.theta],
+                                             "lidar": self.lidar is not None})
 
     def check_answers(self, timeout: float = 2.0) -> None:
         """PING the device through its own pty, as a host would; raises when it does not answer."""
@@ -185,23 +300,40 @@ class MworSimulator(_MworRig):
                     self._apply_faults(now)
                     self.device.tick(now)
                     self._drain_device_record()
+                self._tick_lidar(now)
                 next_tick += cfg.firmware_tick_s
             if self.recorder is not None and now >= next_record:
                 self._record_ground_truth()
                 next_record += record_period
+                if self.lidar is not None and now >= self._next_lidar_record:
+                    self._next_lidar_record = now + cfg.lidar_record_period_s
+                    self.recorder.log("/sim/lidar", self.lidar_figures())
             self.busy_s += time.perf_counter() - busy0
 
     def _apply_faults(self, now: float) -> None:
         """Device faults at a firmware tick: the serial side hangs while a device_silent window is on,
-        the base is held in place while a body_stuck window is on. Records the scenario's start once."""
+        the base is held in place while a body_stuck window is on, the LiDAR's cable is out while a
+        lidar_unplug window is on, and a lidar_garbage window sends ``bytes`` random bytes on the LiDAR's
+        line every ``period_s``. Records the scenario's start once."""
         offset = time.time() - time.monotonic()
         if not self._start_recorded and self.faults.t0 is not None:
             self._start_recorded = True
             if self.recorder is not None:
                 self.recorder.log("/sim/scenario", {"event": "start"}, t=self.faults.t0 + offset)
         edges = self.faults.edges(now)
+        if self.lidar is not None:
+            for window in self.faults.active(now, "lidar_garbage"):
+                if now >= self._next_garbage:
+                    self._next_garbage = now + float(window.params.get("period_s", 0.5))
+                    n = max(1, int(window.params.get("bytes", 64)))
+                    with contextlib.suppress(OSError, ValueError):  # the pty may be gone
+                        self.lidar.send_garbage(self._garbage_rng.integers(0, 256, n, dtype=np.uint8).tobytes())
         if not edges:
             return
+        if self.lidar is not None:
+            for window, starting in edges:
+                if window.kind == "lidar_unplug":
+                    (self.lidar.unplug if starting else self.lidar.replug)()
         self.device.responsive = not self.faults.active(now, "device_silent")
         self.world.hold_in_place(bool(self.faults.active(now, "body_stuck")))
         for window, starting in edges:
@@ -239,11 +371,26 @@ class MworSimulator(_MworRig):
                 self.recorder.log("/sim/opencr/goal", {"wheel_goals": list(goal.wheel_goals),
                                                        "reason": goal.reason}, t=goal.time + offset)
 
+    def lidar_figures(self) -> dict[str, float | int]:
+        """The simulated LiDAR's counters (empty without one)."""
+        if self.lidar is None:
+            return {}
+        dev = self.lidar.device
+        names = ("nodes_sent", "nodes_skipped", "revolutions", "requests_ok", "garbage_bytes", "checksum_errors",
+                 "ignored_requests", "resets", "motor_on", "scanning")
+        out: dict[str, float | int] = {}
+        for name in names:
+            value = getattr(dev, name)
+            out[name] = int(value) if isinstance(value, bool) else value
+        out["busy_s"] = round(self.lidar_busy_s, 4)
+        return out
+
     def figures(self) -> dict[str, float | int]:
         """Real-time factor achieved, the headroom (sim s per compute s) and device counters."""
         sim_time = self.world.time
         dev = self.device
-        return {
+        lidar = {f"lidar_{k}": v for k, v in self.lidar_figures().items()}
+        return {**lidar,
             "sim_time_s": round(sim_time, 3),
             "real_time_factor": round(sim_time / self.wall_s, 4) if self.wall_s else 0.0,
             "compute_real_time_factor": round(sim_time / self.busy_s, 2) if self.busy_s else 0.0,
@@ -255,6 +402,8 @@ class MworSimulator(_MworRig):
 
     def close(self) -> None:
         if self.recorder is not None:
+            if self.lidar is not None:
+                self.recorder.log("/sim/lidar", self.lidar_figures())  # the counters at the end
             self.recorder.log("/sim/summary", self.figures())
             self.recorder.close()
         self._close_rig()
@@ -269,8 +418,9 @@ class LockstepMworSimulator(_MworRig):
     real pty through the unmodified driver.
     """
 
-    def __init__(self, clock: SimClock, config: MworSimConfig | None = None, link: Path | None = None) -> None:
-        super().__init__(config, link, clock=clock.now)
+    def __init__(self, clock: SimClock, config: MworSimConfig | None = None, link: Path | None = None,
+                 lidar_link: Path | None = None) -> None:
+        super().__init__(config, link, clock=clock.now, lidar_link=lidar_link)
         self.clock = clock
         self._next_tick = clock.now()
         self.trace: list[tuple[float, float, float, float]] = []  # (t, x, y, θ) at every firmware tick
@@ -288,6 +438,7 @@ class LockstepMworSimulator(_MworRig):
             t = self._next_tick
             with self._lock:
                 self.device.tick(t)
+            self._tick_lidar(t)
             pose = self.world.pose()
             self.trace.append((t, pose.x, pose.y, pose.theta))
             self._next_tick += self.config.firmware_tick_s

@@ -31,10 +31,18 @@ def harness() -> MworHarness:
 # ------------------------------------------------------------------------------ the contract
 def test_every_scenario_and_fault_builds_a_spec(harness: MworHarness) -> None:
     assert harness.fault_names() == ("none", "serial-unplug", "serial-bit-errors", "serial-byte-loss",
-                                     "serial-delay", "device-silent", "stuck", "cpu-load")
+                                     "serial-delay", "device-silent", "stuck", "cpu-load", "lidar-unplug",
+                                     "lidar-garbage")
     for scenario in harness.scenarios:
         for fault in harness.fault_names():
-            assert harness.not_applicable(scenario, fault) is None
+            why = harness.not_applicable(scenario, fault)
+            lidar = fault.startswith("lidar-")
+            mapping = scenario.startswith("mapping-")
+            # the LiDAR faults pair with the room's mapping drive only; a mapping drive with nothing else
+            assert (why is None) == (fault == "none" or (lidar and scenario == "mapping-room")
+                                     or (not lidar and not mapping)), (scenario, fault, why)
+            if why is not None:
+                continue
             spec = harness.cell_spec(scenario, fault, seed=2)
             assert spec.seed == 2 and spec.plan.name == fault
             assert spec.name.endswith(("" if fault == "none" else f"-{fault}") + "-s2")
@@ -79,7 +87,7 @@ def test_the_shipped_matrices_hold_every_scenario_and_fault() -> None:
     full = [c for c in load_matrix("full").cells if c.robot == "mwor"]
     pairs = {(c.scenario, c.fault) for c in full if c.control == "none"}
     h = load_harness("mwor")
-    assert pairs == {(s, f) for s in h.scenarios for f in h.fault_names()}
+    assert pairs == {(s, f) for s in h.scenarios for f in h.fault_names() if h.not_applicable(s, f) is None}
     assert all(c.expect == "fail" for c in full if c.fault == "stuck" or c.control != "none")
 
 

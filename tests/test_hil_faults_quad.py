@@ -235,8 +235,8 @@ def test_udp_partition_in_offboard_flight_end_to_end(tmp_path: Path) -> None:
 
 
 @pytest.mark.hil
-@pytest.mark.parametrize(("fault_params", "phase"), [({"start_s": 2.0}, "takeoff"),
-                                                      ({"start_s": 6.0, "duration_s": 4.0}, "offboard, 4 s")])
+@pytest.mark.parametrize(("fault_params", "phase"), [({"start_s": 1.5}, "takeoff"),
+                                                      ({"start_s": 3.0, "duration_s": 4.0}, "offboard, 4 s")])
 def test_partition_in_every_phase_of_takeoff_land_ends_landed_exit_5(tmp_path: Path, fault_params: dict,
                                                                      phase: str) -> None:
     _spec, cell = _run(tmp_path, "takeoff-land", "udp-partition", fault_params)
@@ -250,7 +250,7 @@ def test_partition_in_every_phase_of_takeoff_land_ends_landed_exit_5(tmp_path: P
 def test_partition_during_the_landing_ends_landed_exit_0(tmp_path: Path) -> None:
     """The autopilot had the land command before the link went: it lands on its own; the daemon,
     seeing it landed and disarmed once the link is back, ends the mission as planned."""
-    _spec, cell = _run(tmp_path, "takeoff-land", "udp-partition", {"start_s": 7.5, "duration_s": 2.0})
+    _spec, cell = _run(tmp_path, "takeoff-land", "udp-partition", {"start_s": 6.5, "duration_s": 2.0})
     assert cell.passed, cell.failures()
     figures = {f.name: f for f in cell.figures}
     assert figures["daemon_exit_code"].value == 0 and figures["landed_and_disarmed"].value == 1.0

@@ -24,6 +24,7 @@ the socket or serial port failing under the receive thread (``connection_error``
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import errno
 import math
@@ -244,6 +245,8 @@ class MavlinkClient(DriverClient):
         self._state_lock = threading.Condition()
         self._telemetry: dict[str, Stamped] = {}
         self._last_from_autopilot = -math.inf
+        #: (start, end) monotonic s of the recent silences of the autopilot longer than 0.1 s.
+        self._gaps: collections.deque[tuple[float, float]] = collections.deque(maxlen=64)
         self._acks: dict[int, tuple[Any, float]] = {}
         self._params: dict[str, tuple[float, float]] = {}
         self._setpoint: Setpoint | None = None
@@ -364,6 +367,8 @@ class MavlinkClient(DriverClient):
                 log.info("MAVLink peer bound", extra={"peer": f"{peer_filter.peer[0]}:{peer_filter.peer[1]}"})
         with self._state_lock:
             if from_autopilot:
+                if now - self._last_from_autopilot > 0.1 and math.isfinite(self._last_from_autopilot):
+                    self._gaps.append((self._last_from_autopilot, now))
                 self._last_from_autopilot = now
             if kind == "COMMAND_ACK":
                 if message.target_system in (0, self.config.system_id) and \
@@ -455,6 +460,17 @@ class MavlinkClient(DriverClient):
         """Seconds since the last message of any kind from the autopilot (inf: none yet)."""
         with self._state_lock:
             return time.monotonic() - self._last_from_autopilot
+
+    def longest_silence_since(self, since: float) -> float:
+        """The longest time (s) the autopilot was silent after monotonic time ``since``, the silence
+        going on now included (a link that was down and came back meanwhile shows here)."""
+        with self._state_lock:
+            now = time.monotonic()
+            longest = now - max(self._last_from_autopilot, since)
+            for start, end in self._gaps:
+                if end > since:
+                    longest = max(longest, end - max(start, since))
+            return longest
 
     @property
     def peer(self) -> tuple[str, int] | None:

@@ -35,12 +35,33 @@ What is judged, and from what (the daemon's own telemetry never decides):
   arrival, one READ round trip later, as information) and firmware heartbeat timeouts (judged zero in
   cells without a link fault: no safety trip caused by the daemon's own lateness).
 
+* **Mapping** (``mapping-office``, ``mapping-corridor``, ``mapping-room``): the simulator builds the
+  indoor world and runs the simulated RPLIDAR; the daemon drives the world's route (from its start
+  pose, around the closed route and back, as waypoints in the start pose's frame) with the LiDAR and
+  SLAM on, and writes its map on exit. The judge reads that map file (``map/map.pgm`` + ``map.yaml``:
+  the robot's product, like a delivered file) and scores it against the simulator's own ground truth
+  (``/sim/world``: the grid and the start pose) with :func:`map_scores`: the map is placed in the
+  world by the start pose (the map frame is the start pose's frame), and ``map_iou`` = TP / (|G| + FP),
+  where G is the ground truth's surface seen from the route (occupied cells next to free space that a
+  beam from the route reaches), TP the cells of G with an occupied map cell within one cell
+  (``map_tolerance_cells``) and FP the occupied map cells farther than that from every occupied
+  ground-truth cell. ``slam_pose_rms_error``: the SLAM poses the daemon published
+  (``/mwor/slam_pose``, placed in the world the same way) against the simulator's ground truth at
+  each scan's time. Tracking is judged as in the other scenarios, against the route rebuilt from the
+  world and placed at the recorded start pose.
+* **LiDAR faults** (``lidar-unplug``, ``lidar-garbage``, mapping scenarios only): the simulated LiDAR's
+  cable comes out for the window (its pty closes, the stable link goes, it comes back idle with the
+  motor off) or its line carries bursts of random bytes; the daemon must keep tracking on odometry,
+  reconnect, and still deliver a map; the device's record (``/sim/lidar``: revolutions streamed after
+  the window) shows that it was started again.
+
 The daemon's link events, its own tracking error, its loop statistics and health values appear as
 information (``source = "daemon"``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import math
@@ -60,7 +81,14 @@ from hil.proxies.pty_relay import TO_DEVICE
 from hil.proxies.serial_relay import SerialRelay
 from hil.report import Figure
 from onboard.control.trajectories import Trajectory
-from onboard.daemons.mwor import MworConfig, OpenCRLinkConfig, OutputConfig, TrajectoryConfig
+from onboard.daemons.mwor import (
+    LidarConfig,
+    MworConfig,
+    OpenCRLinkConfig,
+    OutputConfig,
+    TrajectoryConfig,
+)
+from onboard.navigation.slam.geometry import compose
 from onboard.runtime.config import dump_config
 from onboard.runtime.realtime import RealtimeConfig
 
@@ -71,9 +99,18 @@ SCENARIOS: dict[str, tuple[str, str]] = {
     "line": ("line", "straight line at 0.3 m/s away from the start (error grows with the odometry's drift)"),
     "rounded-square": ("rounded_square", "1.5 m square with 0.3 m corners at 0.3 m/s, heading along the path"),
 }
+#: Mapping scenarios: name → (indoor world, what it does). The trajectory kind is "route".
+MAPPING: dict[str, tuple[str, str]] = {
+    "mapping-office": ("office", "office floor: the corridor and five rooms (about 60 m) at 0.3 m/s, LiDAR + SLAM, "
+                       "map judged against the world's ground truth"),
+    "mapping-corridor": ("corridor", "ring corridor round a closed core (about 50 m) at 0.3 m/s, LiDAR + SLAM"),
+    "mapping-room": ("room", "furnished room: a loop round the table (about 14 m) at 0.3 m/s, LiDAR + SLAM"),
+}
+SCENARIOS.update({name: ("route", text) for name, (_, text) in MAPPING.items()})
 #: The trajectory the ``wrong-path`` control drives instead of the scenario's.
 WRONG_PATH: dict[str, str] = {"figure_eight": "circle", "circle": "figure_eight", "line": "circle",
-                              "rounded_square": "circle"}
+                              "rounded_square": "circle", "route": "circle"}
+LIDAR_FAULTS = frozenset({"lidar_unplug", "lidar_garbage"})
 LINK_LOSS = frozenset({"unplug", "device_silent"})
 CORRUPTING = frozenset({"bit_errors", "drop_bytes", "insert_bytes"})
 VELOCITY_ITEMS = ("cmd_velocity_linear_x", "cmd_velocity_linear_y", "cmd_velocity_angular_z")
@@ -87,7 +124,9 @@ END_MARGIN_S = 1.5
 
 @dataclass(frozen=True)
 class MworParams:
-    """A cell's scenario settings (s, Hz) and limits (m, rad, s, ms; fractions for progress)."""
+    """A cell's scenario settings (s, Hz) and limits (m, rad, s, ms; fractions for progress). Mapping:
+    the route's speed (m/s), the simulated LiDAR's rate (Hz), the SLAM's particles, the map's IoU bar
+    and matching tolerance (cells of 0.05 m), the SLAM pose's RMS bar (m) and the fewest SLAM poses."""
 
     duration_s: float = 30.0
     start_delay_s: float = 1.0
@@ -109,6 +148,14 @@ class MworParams:
     fault_max_limit_m: float = 0.08
     min_commands_checked: int = 100
     period_error_p99_limit_ms: float = 2.0
+    # mapping scenarios
+    route_speed_m_s: float = 0.3
+    lidar_rate_hz: float = 5.5
+    particles: int = 30
+    map_iou_limit: float = 0.8
+    map_tolerance_cells: int = 1
+    slam_rms_limit_m: float = 0.10
+    min_slam_poses: int = 50
 
     def __post_init__(self) -> None:
         if self.heading not in ("tangent", "fixed"):
@@ -120,10 +167,100 @@ class MworParams:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
 
 
-def trajectory_config(kind: str, params: MworParams) -> TrajectoryConfig:
-    """The daemon's trajectory section for ``kind`` with the cell's duration, delay and heading."""
+def trajectory_config(kind: str, params: MworParams, world: str | None = None) -> TrajectoryConfig:
+    """The daemon's trajectory section for ``kind`` with the cell's duration, delay and heading; a
+    ``route`` drives the indoor ``world``'s route (:func:`route_waypoints`)."""
+    if kind == "route":
+        if world is None:
+            raise ValueError("a route needs its indoor world")
+        return TrajectoryConfig(kind="route", duration=params.duration_s, start_delay_s=params.start_delay_s,
+                                waypoints=route_waypoints(world), speed=params.route_speed_m_s)
     return TrajectoryConfig(kind=kind, duration=params.duration_s, start_delay_s=params.start_delay_s,  # type: ignore[arg-type]
                             heading=params.heading)  # type: ignore[arg-type]
+
+
+def route_waypoints(world: str, start_index: int = 0) -> tuple[tuple[float, float], ...]:
+    """The world's closed route as the daemon drives it, in the frame of the start pose (m): from the
+    start to the route's first point, round the route back to that point, and back to the start."""
+    from sim_backends.indoor_worlds import get_world
+
+    w = get_world(world)
+    sx, sy, sth = w.start_poses[start_index]
+    pts = [(sx, sy), *w.route, w.route[0], (sx, sy)]
+    c, s = math.cos(sth), math.sin(sth)
+    out: list[tuple[float, float]] = []
+    for x, y in pts:
+        dx, dy = x - sx, y - sy
+        q = (round(c * dx + s * dy, 6) + 0.0, round(-s * dx + c * dy, 6) + 0.0)
+        if not out or math.hypot(q[0] - out[-1][0], q[1] - out[-1][1]) > 1e-9:
+            out.append(q)
+    return tuple(out)
+
+
+def read_map_server(yaml_path: Path) -> tuple[np.ndarray, float, tuple[float, float]]:
+    """A ROS map_server map: (occupied mask with row 0 at the lowest y, resolution m, origin x y m)."""
+    import cv2
+
+    meta: dict[str, str] = {}
+    for line in Path(yaml_path).read_text().splitlines():
+        key, sep, value = line.partition(":")
+        if sep:
+            meta[key.strip()] = value.strip()
+    try:
+        res = float(meta["resolution"])
+        ox, oy = (float(v) for v in meta["origin"].strip("[]").split(",")[:2])
+        image = Path(yaml_path).with_name(meta["image"])
+        thresh = float(meta.get("occupied_thresh", 0.65))
+        negate = int(meta.get("negate", 0))
+    except (KeyError, ValueError) as exc:
+        raise ValueError(f"{yaml_path}: not a map_server map ({exc})") from None
+    img = cv2.imread(str(image), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 2:
+        raise ValueError(f"{image}: cannot read the map image")
+    v = img.astype(np.float64) / 255.0
+    p_occ = v if negate else 1.0 - v
+    return np.ascontiguousarray((p_occ > thresh)[::-1]), res, (ox, oy)
+
+
+def place_map(occupied: np.ndarray, res: float, origin: Sequence[float], start: Sequence[float],
+              shape: tuple[int, ...], truth_res: float, truth_origin: Sequence[float]) -> tuple[np.ndarray, int]:
+    """The map's occupied cells (row 0 at the lowest y, in the frame of pose ``start``) on the truth's grid
+    (``shape``, ``truth_res``, ``truth_origin``): the mask and the number of cells that fell outside it."""
+    iy, ix = np.nonzero(occupied)
+    mx, my = origin[0] + (ix + 0.5) * res, origin[1] + (iy + 0.5) * res
+    c, s = math.cos(start[2]), math.sin(start[2])
+    wx, wy = start[0] + c * mx - s * my, start[1] + s * mx + c * my
+    gy = np.floor((wy - truth_origin[1]) / truth_res).astype(int)
+    gx = np.floor((wx - truth_origin[0]) / truth_res).astype(int)
+    inside = (gy >= 0) & (gy < shape[0]) & (gx >= 0) & (gx < shape[1])
+    pred = np.zeros(shape, dtype=bool)
+    pred[gy[inside], gx[inside]] = True
+    return pred, int(np.sum(~inside))
+
+
+def map_scores(occupied: np.ndarray, res: float, origin: tuple[float, float], start: Sequence[float],
+               truth_occupied: np.ndarray, truth_visible: np.ndarray, truth_res: float,
+               truth_origin: Sequence[float], tolerance_cells: int = 1) -> dict[str, float | int]:
+    """The map (occupied mask, row 0 at the lowest y, in the frame of pose ``start``) scored against the
+    ground truth: its occupied cells placed in the world and on the truth's grid; ``iou`` = TP / (|G| + FP)
+    with G the visible surface, TP its cells with a map cell within ``tolerance_cells``, FP the map's
+    occupied cells farther than that from every occupied truth cell; also precision, recall and the
+    strict IoU against the visible surface (no tolerance)."""
+    import cv2
+
+    pred, outside = place_map(occupied, res, origin, start, truth_occupied.shape, truth_res, truth_origin)
+    k = np.ones((2 * tolerance_cells + 1,) * 2, np.uint8)
+    near_truth = cv2.dilate(truth_occupied.astype(np.uint8), k).astype(bool)
+    near_pred = cv2.dilate(pred.astype(np.uint8), k).astype(bool)
+    g = truth_visible
+    tp = int(np.sum(g & near_pred))
+    fp = int(np.sum(pred & ~near_truth)) + outside
+    n_pred = int(pred.sum()) + outside
+    return {"iou": tp / (int(g.sum()) + fp) if g.any() else 0.0,
+            "precision": 1.0 - fp / n_pred if n_pred else 0.0,
+            "recall": tp / int(g.sum()) if g.any() else 0.0,
+            "strict_iou": float(np.sum(pred & g) / max(1, np.sum(pred | g))),
+            "map_cells": n_pred, "truth_cells": int(g.sum()), "false_cells": fp}
 
 
 # ------------------------------------------------------------------------------------------- the link tap
@@ -325,6 +462,47 @@ class MworHarness(RobotHarness):
     def kind(self, run: CellRun) -> str:
         return SCENARIOS[run.spec.scenario][0]
 
+    @staticmethod
+    def world(run: CellRun) -> str | None:
+        """The indoor world of a mapping scenario, None for the others (the empty floor)."""
+        entry = MAPPING.get(run.spec.scenario)
+        return None if entry is None else entry[0]
+
+    def trajectory(self, run: CellRun, kind: str | None = None) -> TrajectoryConfig:
+        return trajectory_config(kind or self.kind(run), run.params, self.world(run))
+
+    def not_applicable(self, scenario: str, fault: str) -> str | None:
+        """The LiDAR faults need a LiDAR (mapping scenarios); the mapping scenarios pair with them, the
+        CPU load and nothing else (their OpenCR faults are the tracking scenarios' cells)."""
+        from faults.catalogue import robot_faults
+
+        if fault == "none":
+            return None
+        kinds = {k for k, _ in robot_faults("mwor")[fault].kinds}
+        if kinds & LIDAR_FAULTS and scenario not in MAPPING:
+            return "a LiDAR fault needs a scenario with the LiDAR (the mapping scenarios)"
+        if scenario in MAPPING and not kinds & LIDAR_FAULTS:
+            return "the OpenCR faults and the CPU load are judged on the tracking scenarios"
+        if scenario in MAPPING and scenario != "mapping-room":
+            return "the LiDAR faults are judged on the room's route (the shortest mapping drive)"
+        return None
+
+    def make_params(self, scenario: str, overrides: Mapping[str, Any] | None) -> MworParams:
+        """A mapping scenario's duration is its route's (at ``route_speed_m_s``), its tracking limits
+        are wider (the route stops at each waypoint; the fused pose follows SLAM), unless the cell sets them."""
+        params: MworParams = super().make_params(scenario, overrides)
+        if scenario not in MAPPING:
+            return params
+        given = set(overrides or {})
+        changes: dict[str, Any] = {}
+        if "duration_s" not in given:
+            route = trajectory_config("route", params, MAPPING[scenario][0]).build()
+            changes["duration_s"] = math.ceil(route.duration)
+        for key, value in (("rms_limit_m", 0.05), ("max_limit_m", 0.12), ("heading", "fixed")):
+            if key not in given:
+                changes[key] = value
+        return replace(params, **changes)
+
     def fault_kinds(self, run: CellRun) -> frozenset[str]:
         return run.spec.plan.kinds
 
@@ -332,8 +510,13 @@ class MworHarness(RobotHarness):
     def simulator_argv(self, run: CellRun) -> list[str]:
         """``jetbridge sim mwor`` (the engine runs it under SCHED_FIFO below the daemon where the machine
         allows it: the simulated OpenCR stands for a microcontroller whose timing the load must not touch)."""
-        return [*jetbridge_command(), "sim", "mwor", "--endpoints", str(run.out_dir / "endpoints.json"),
+        argv = [*jetbridge_command(), "sim", "mwor", "--endpoints", str(run.out_dir / "endpoints.json"),
                 "--record", str(run.sim_record)]
+        world = self.world(run)
+        if world is not None:
+            argv += ["--world", world, "--lidar-link", str(run.out_dir / "lidar"),
+                     "--lidar-rate", f"{run.params.lidar_rate_hz:g}"]
+        return argv
 
     def connect(self, run: CellRun, endpoints: dict[str, Any]) -> dict[str, Any]:
         out = dict(endpoints)
@@ -350,13 +533,20 @@ class MworHarness(RobotHarness):
         """The daemon's configuration for this cell (``kind``: another trajectory, for wrong-path)."""
         p: MworParams = run.params
         base = MworConfig()
+        lidar, slam = None, base.slam
+        if self.world(run) is not None:
+            lidar = LidarConfig(port=str(endpoints["lidar"]))
+            slam = replace(base.slam, map_dir=run.out_dir / "map",
+                           filter=replace(base.slam.filter, particles=p.particles, seed=run.spec.seed))
         return replace(
             base,
             opencr=replace(OpenCRLinkConfig(), port=str(endpoints["opencr"])),
             control=replace(base.control, rate_hz=p.rate_hz),
-            trajectory=trajectory_config(kind or self.kind(run), p),
+            trajectory=self.trajectory(run, kind),
             output=OutputConfig(telemetry=run.daemon_record, health=run.health_path),
             realtime=RealtimeConfig(policy=p.realtime),  # type: ignore[arg-type]
+            lidar=lidar,
+            slam=slam,
         )
 
     def daemon_config(self, run: CellRun, endpoints: dict[str, Any]) -> str:
@@ -379,6 +569,7 @@ class MworHarness(RobotHarness):
         time.sleep(run.params.start_delay_s)
         super().start_scenario(run)
         run.extra["cpu0"] = _cpu_seconds(run.daemon.pid if run.daemon else None)
+        run.extra["child_cpu0"] = _children_cpu_seconds(run.daemon.pid if run.daemon else None)
 
     def run_scenario(self, run: CellRun) -> None:
         assert run.t_start is not None
@@ -395,6 +586,10 @@ class MworHarness(RobotHarness):
         cpu0 = run.extra.get("cpu0")
         wall = time.monotonic() - run.t_start
         run.extra["daemon_cpu_percent"] = None if cpu0 is None or cpu1 is None else 100.0 * (cpu1 - cpu0) / wall
+        child0 = run.extra.get("child_cpu0")
+        child1 = _children_cpu_seconds(run.daemon.pid if run.daemon else None)
+        run.extra["worker_cpu_percent"] = (None if child0 is None or child1 is None or self.world(run) is None
+                                           else 100.0 * (child1 - child0) / wall)
 
     def stop(self, run: CellRun) -> None:
         super().stop(run)
@@ -410,8 +605,11 @@ class MworHarness(RobotHarness):
         sim = run.sim_topics()
         p: MworParams = run.params
         kinds = self.fault_kinds(run)
-        trajectory = trajectory_config(self.kind(run), p).build()
+        trajectory = self.trajectory(run).build()
         period = 1.0 / p.rate_hz
+        world_rec = sim.get("/sim/world", [])
+        start = np.asarray(world_rec[0].payload["start_pose"], dtype=float) if world_rec else np.zeros(3)
+        run.extra["start_pose"] = start if world_rec else None
         truth_rec = sim.get("/sim/ground_truth", [])
         if not truth_rec:
             raise ValueError("the simulator recorded no ground truth")
@@ -433,6 +631,8 @@ class MworHarness(RobotHarness):
         inside = (gt_t >= t0) & (gt_t <= t0 + p.duration_s)
         t, truth = gt_t[inside], gt[inside]
         ref = reference_poses(trajectory, t - t0)
+        if world_rec and len(ref):  # the route is driven in the start pose's frame
+            ref = compose(start, ref)
         err = np.hypot(truth[:, 0] - ref[:, 0], truth[:, 1] - ref[:, 1]) if len(t) else np.array([])
         theta = np.unwrap(truth[:, 2]) if len(t) else np.array([])
         head_err = (theta - ref[:, 2] + math.pi) % (2 * math.pi) - math.pi if len(t) else np.array([])
@@ -480,8 +680,10 @@ class MworHarness(RobotHarness):
             figures += self._link_loss_figures(run, sim, windows, write_t, vel_t, t, err)
         if corrupting:
             figures += self._corrupting_figures(run, vel_t, vel_raw, t, err, excluded)
+        if self.world(run) is not None:
+            figures += self._mapping_figures(run, sim, gt_t, gt, start if world_rec else None)
         figures += self._fault_bookkeeping(run, windows)
-        figures += self._daemon_figures(run, gt_t, gt)
+        figures += self._daemon_figures(run, gt_t, gt, start)
         figures += exit_code_figures(run, 0)
         self._write_faults_json(run, windows, float(t[0]) if len(t) else t0)
         return figures
@@ -583,6 +785,86 @@ class MworHarness(RobotHarness):
                    description=f"the daemon's own position error, from {p.settle_s:g} s after the window's end"),
         ]
 
+    def _mapping_figures(self, run: CellRun, sim: Mapping[str, list], gt_t: np.ndarray, gt: np.ndarray,
+                         start: np.ndarray | None) -> list[Figure]:
+        """The map file the daemon wrote against the simulator's ground-truth grid, the SLAM poses it
+        published against the ground truth, and the LiDAR's own record."""
+        from sim_backends.mwor_sim import grid_from_record
+
+        p: MworParams = run.params
+        world_rec = sim.get("/sim/world", [])
+        scores: dict[str, Any] = {}
+        why = None
+        yaml = run.out_dir / "map" / "map.yaml"
+        if not world_rec or start is None:
+            why = "the simulator recorded no world"
+        elif not yaml.exists():
+            why = "the daemon wrote no map"
+        else:
+            w = world_rec[0].payload
+            try:
+                occ, res, origin = read_map_server(yaml)
+                truth, visible = grid_from_record(w, "occupied"), grid_from_record(w, "visible")
+                scores = map_scores(occ, res, origin, start, truth, visible, float(w["resolution"]), w["origin"],
+                                    p.map_tolerance_cells)
+                pred, _ = place_map(occ, res, origin, start, truth.shape, float(w["resolution"]), w["origin"])
+                run.extra["map_overlay"] = (pred, truth, visible, tuple(w["origin"]), float(w["resolution"]))
+            except ValueError as exc:
+                why = str(exc)
+        run.extra["map_scores"] = scores
+        if why:
+            run.progress(f"[{run.spec.name}] map not judged: {why}")
+        # the SLAM poses the daemon published (its product, like the map) against the ground truth
+        slam_err = np.array([])
+        poses = run.daemon_topics().get("/mwor/slam_pose", [])
+        if poses and start is not None and len(gt_t) > 1:
+            ts = np.array([r.payload.get("t_scan_wall", r.t) for r in poses], dtype=float)
+            est = compose(start, np.array([r.payload["pose"] for r in poses], dtype=float).reshape(-1, 3))
+            ok = (ts >= gt_t[0]) & (ts <= gt_t[-1])
+            gx, gy = np.interp(ts[ok], gt_t, gt[:, 0]), np.interp(ts[ok], gt_t, gt[:, 1])
+            slam_err = np.hypot(est[ok, 0] - gx, est[ok, 1] - gy)
+            run.extra["slam_track"] = (est[ok], np.column_stack((gx, gy)))
+        lidar = sim.get("/sim/lidar", [])
+        last = lidar[-1].payload if lidar else {}
+        tol = p.map_tolerance_cells
+        fault_figures: list[Figure] = []
+        lidar_windows = [w for w in run.extra.get("windows", []) if w["kind"] in LIDAR_FAULTS]
+        if run.spec.device_plan.kinds & LIDAR_FAULTS:
+            after = None
+            if lidar_windows:  # revolutions the device streamed from 2 s after the window's end to the last sample
+                end = max(w["end"] for w in lidar_windows) + 2.0
+                later = [r.payload.get("revolutions", 0) for r in lidar if r.t >= end]
+                before = [r.payload.get("revolutions", 0) for r in lidar if r.t < end]
+                if later:
+                    after = float(later[-1] - (before[-1] if before else 0))
+            fault_figures.append(Figure(
+                "lidar_revolutions_after_fault", after, "", 10.0, ">=",
+                "revolutions the simulated LiDAR streamed from 2 s after the fault window's end (its own record): "
+                "the daemon started it again"))
+        return [*fault_figures,
+            Figure("map_iou", scores.get("iou"), "", p.map_iou_limit, ">=",
+                   f"occupied cells of the daemon's map file against the ground truth's surface seen from the route: "
+                   f"TP / (|truth| + FP), matched within {tol} cell(s) of {0.05 * tol:g} m"),
+            Figure("map_precision", scores.get("precision"), "",
+                   description="fraction of the map's occupied cells within the tolerance of an occupied true cell"),
+            Figure("map_recall", scores.get("recall"), "",
+                   description="fraction of the visible true surface with an occupied map cell within the tolerance"),
+            Figure("map_strict_iou", scores.get("strict_iou"), "",
+                   description="|map ∩ visible surface| / |map ∪ visible surface|, cell for cell (no tolerance; "
+                   "a wall mapped two cells thick halves it)"),
+            Figure("slam_pose_rms_error", _rms(slam_err), "m", p.slam_rms_limit_m, "<=",
+                   "the SLAM poses the daemon published, placed at the recorded start pose, against the "
+                   "simulator's ground truth at each scan's time"),
+            Figure("slam_pose_max_error", _max(slam_err), "m", description="the largest of the same"),
+            Figure("slam_poses", float(len(slam_err)), "", float(p.min_slam_poses), ">=",
+                   "SLAM poses published during the run (one per scan the filter took)"),
+            Figure("lidar_revolutions", last.get("revolutions"), "",
+                   description="revolutions the simulated LiDAR streamed (its own record, last sample)"),
+            Figure("slam_worker_cpu_measured", run.extra.get("worker_cpu_percent"), "% of one core",
+                   description="CPU time of the daemon's child processes (the SLAM worker) / wall time over the "
+                   "scenario, measured by the harness"),
+        ]
+
     def _corrupting_figures(self, run: CellRun, vel_t: np.ndarray, vel_raw: np.ndarray, t: np.ndarray,
                             err: np.ndarray, outages: list[tuple[float, float]]) -> list[Figure]:
         p: MworParams = run.params
@@ -623,14 +905,16 @@ class MworHarness(RobotHarness):
                                   f"{d.get('latency_ms_p99')} ms)"))
         return out
 
-    def _daemon_figures(self, run: CellRun, gt_t: np.ndarray, gt: np.ndarray) -> list[Figure]:
-        """What the daemon says about itself: information only."""
+    def _daemon_figures(self, run: CellRun, gt_t: np.ndarray, gt: np.ndarray,
+                        start: np.ndarray | None = None) -> list[Figure]:
+        """What the daemon says about itself: information only (its poses placed at ``start``)."""
         daemon = run.daemon_topics()
         states = daemon.get("/mwor/state", [])
         est_err = None
         if states:
             et = np.array([r.t for r in states])
-            est = np.array([r.payload["pose"][:2] for r in states])
+            est = np.array([r.payload["pose"] for r in states], dtype=float).reshape(-1, 3)
+            est = (est if start is None else compose(start, est))[:, :2]
             ex, ey = np.interp(et, gt_t, gt[:, 0]), np.interp(et, gt_t, gt[:, 1])
             est_err = float(np.max(np.hypot(est[:, 0] - ex, est[:, 1] - ey)))
         loop = daemon.get("/mwor/loop", [])
@@ -694,7 +978,9 @@ class MworHarness(RobotHarness):
         ax.plot(judged.truth[:, 0], judged.truth[:, 1], "C0", lw=1.5, label="actual (simulator ground truth)")
         states = run.daemon_topics().get("/mwor/state", [])
         if states:
-            est = np.array([r.payload["pose"][:2] for r in states])
+            est = np.array([r.payload["pose"] for r in states], dtype=float).reshape(-1, 3)
+            start = run.extra.get("start_pose")
+            est = est if start is None else compose(start, est)
             ax.plot(est[:, 0], est[:, 1], "C1", lw=0.8, alpha=0.7, label="daemon's estimate (information)")
         ax.set_aspect("equal")
         ax.set_xlabel("x (m)")
@@ -726,7 +1012,57 @@ class MworHarness(RobotHarness):
         fig.tight_layout()
         fig.savefig(paths[1], dpi=110)
         plt.close(fig)
+        overlay = run.extra.get("map_overlay")
+        if overlay is not None:
+            paths.append(self._plot_map(run, overlay, plt))
         return paths
+
+    @staticmethod
+    def _plot_map(run: CellRun, overlay: tuple, plt: Any) -> Path:
+        """The daemon's map placed on the ground truth: truth grey, the visible surface the map missed red,
+        the map's occupied cells black; the SLAM poses (orange) and the true path (blue)."""
+        pred, truth, visible, origin, res = overlay
+        img = np.ones((*truth.shape, 3))
+        img[truth] = (0.82, 0.82, 0.82)
+        img[visible & ~pred] = (0.9, 0.2, 0.2)
+        img[pred] = (0.0, 0.0, 0.0)
+        h, w = truth.shape
+        fig, ax = plt.subplots(figsize=(8, 8 * h / w + 0.8))
+        ax.imshow(img, origin="lower", extent=(origin[0], origin[0] + w * res, origin[1], origin[1] + h * res),
+                  interpolation="nearest")
+        track = run.extra.get("slam_track")
+        if track is not None:
+            est, true_xy = track
+            ax.plot(true_xy[:, 0], true_xy[:, 1], "C0", lw=1.0, label="true path (simulator)")
+            ax.plot(est[:, 0], est[:, 1], "C1", lw=0.8, label="SLAM poses (the daemon's)")
+            ax.legend(loc="upper right", fontsize=8)
+        sc = run.extra.get("map_scores") or {}
+        ax.set_title(f"{run.spec.name}: map IoU {sc.get('iou', float('nan')):.3f} (black: the daemon's map, "
+                     "red: surface missed)", fontsize=9)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        path = run.out_dir / "map.png"
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        return path
+
+
+def _children_cpu_seconds(pid: int | None) -> float | None:
+    """User + system CPU time (s) of the live child processes of ``pid`` (the SLAM worker), None when unreadable."""
+    if pid is None:
+        return None
+    try:
+        import psutil
+
+        total = 0.0
+        for child in psutil.Process(pid).children(recursive=True):
+            with contextlib.suppress(Exception):
+                t = child.cpu_times()
+                total += float(t.user + t.system)
+        return total
+    except Exception:  # the process is gone or unreadable: no figure, no failure
+        return None
 
 
 def _cpu_seconds(pid: int | None) -> float | None:

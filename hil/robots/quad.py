@@ -764,8 +764,14 @@ class QuadHarness(RobotHarness):
                             if r.t > min(failsafe_t, end) and r.payload["outcome"] == "applied")
         safe = [r.t for r in rec.commands if r.t >= end and r.payload["command"] in (MAV_CMD_NAV_LAND,
                                                                                      MAV_CMD_COMPONENT_ARM_DISARM)]
-        landed_by_window_end = bool(rec.truth[rec.at(end)]["landed"]) and not rec.truth[rec.at(end)]["armed"]
-        no_land_needed = landed_by_window_end or landing_before_loss
+        def on_ground_disarmed(t: float) -> bool:
+            k = rec.at(t)
+            return bool(rec.truth[k]["landed"]) and not rec.truth[k]["armed"]
+
+        # nothing left to command when the vehicle is down and disarmed by the end of the window, or
+        # by the time the daemon is given to react (the failsafe landing finished meanwhile)
+        no_land_needed = (landing_before_loss or on_ground_disarmed(end)
+                          or on_ground_disarmed(end + p.link_return_reaction_s))
         figures = [
             Figure("failsafes_before_fault", float(sum(1 for r in rec.failsafes if r.t < start)), "", 0.0, "<=",
                    "no failsafe before the link was lost"),

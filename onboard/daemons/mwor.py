@@ -20,6 +20,16 @@ the daemon goes ``safe``, stops sending heartbeats (so the firmware holds the wh
 if a write gets through) and reopens the port every ``opencr.reconnect_period_s`` until the board
 answers again, then resumes tracking (``active``).
 
+Mapping (``onboard.daemons.mwor_mapping``): with a ``[lidar]`` table the daemon reads the RPLIDAR
+(scans polled from the driver's queue, never waited for; the port opened and reopened on a supervisor
+thread with a backoff, so an unplugged LiDAR never stops the loop), runs FastSLAM 2.0 on every scan
+in a worker process behind a bounded queue (``[slam]``), and tracks on the odometry corrected by the
+SLAM pose (a complementary correction bounded per step, ``[slam.correction]``). It logs
+``/mwor/slam_pose`` per SLAM result and ``/mwor/map`` (the planning map, PNG) every
+``slam.map_period_s``, and writes ``map.pgm`` + ``map.yaml`` (ROS map_server) and ``trajectory.tum``
+into ``slam.map_dir`` on exit. Without the table: no LiDAR, odometry alone, as before. While the
+LiDAR is lost the daemon keeps driving on odometry (and the last correction).
+
 Scheduling: ``[realtime]`` (:class:`onboard.runtime.realtime.RealtimeConfig`; default SCHED_FIFO
 priority 50, locked memory, a 0.5 ms interpreter switch interval) is applied by the lifecycle
 scaffold between configuration and activation, to every thread of the process (the telemetry
@@ -30,7 +40,10 @@ Health file fields (besides those of the scaffold: ``state``, ``realtime``, ``lo
 ``link`` ("up"/"lost"), ``last_error``, ``tracking_error_m`` (the daemon's own estimate, m),
 ``cpu_percent`` (% of one core since activation), ``safe_reason``; at the end also the summary:
 ``driver_cycle_p50_ms``/``driver_cycle_p99_ms`` (READ + WRITE, ms), ``state_reads``,
-``commands_sent``, ``link_losses``, ``estimated_rms_error_m``, ``estimated_max_error_m``.
+``commands_sent``, ``link_losses``, ``estimated_rms_error_m``, ``estimated_max_error_m``. With a LiDAR:
+``lidar`` ("connecting", "up", "lost"), ``lidar_losses``, ``slam`` (its counters: scans sent, dropped,
+results, update time p50/p99 in ms, corrections accepted and refused, the last offset in m) and at
+the end ``map`` (the map file written).
 
 Exit codes: 0 stopped cleanly (SIGTERM/SIGINT, or the mission's end with ``when_done = "exit"``);
 1 an unexpected error (the wheels stopped first); 2 a configuration error (file and key named)
@@ -40,6 +53,7 @@ at start (absent, silent or not an MWOR table within ``opencr.startup_timeout_s`
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import math
 import time
@@ -56,6 +70,16 @@ from drivers.opencr import DeviceIdentity, OpenCRClient, OpenCRError, OpenCRStat
 from onboard.control.mecanum import MecanumGeometry
 from onboard.control.pi_tracking import PITrackingConfig, PITrackingController, TrackingCommand
 from onboard.control.trajectories import Reference, Trajectory, make_trajectory
+from onboard.daemons.mwor_mapping import (
+    LidarConfig,
+    LidarLink,
+    OdometryHistory,
+    PoseFusion,
+    RouteTrajectory,
+    SlamConfig,
+    SlamWorker,
+    deskew_scan,
+)
 from onboard.navigation.odometry import WheelImuOdometry, yaw_from_quaternion
 from onboard.runtime.config import bounded
 from onboard.runtime.daemon import OutputConfig
@@ -63,10 +87,10 @@ from onboard.runtime.lifecycle import LifecycleDaemon, Phase
 from onboard.runtime.loop import LoopTick
 from onboard.runtime.realtime import RealtimeConfig
 
-__all__ = ["ControlConfig", "MworConfig", "MworDaemon", "OpenCRLinkConfig", "OutputConfig", "SafetyConfig",
-           "TrajectoryConfig", "main", "run"]
+__all__ = ["ControlConfig", "LidarConfig", "MworConfig", "MworDaemon", "OpenCRLinkConfig", "OutputConfig",
+           "SafetyConfig", "SlamConfig", "TrajectoryConfig", "main", "run"]
 
-TrajectoryKind = Literal["line", "circle", "figure_eight", "rounded_square"]
+TrajectoryKind = Literal["line", "circle", "figure_eight", "rounded_square", "route"]
 WhenDone = Literal["hold", "stop", "exit"]
 
 
@@ -94,7 +118,9 @@ class ControlConfig:
 
 @dataclass(frozen=True)
 class TrajectoryConfig:
-    """Reference trajectory; unset parameters take the trajectory's own defaults."""
+    """Reference trajectory; unset parameters take the trajectory's own defaults. ``route``: the
+    ``waypoints`` (m, in the frame of the start pose, the first one (0, 0)) at ``speed`` (default 0.3
+    m/s) with ``accel`` (m/s²), heading fixed; its duration is the route's own."""
 
     kind: TrajectoryKind = "figure_eight"
     duration: float = bounded(30.0, gt=0.0, doc="tracking time (s)")
@@ -108,13 +134,19 @@ class TrajectoryConfig:
     side: float | None = None
     corner_radius: float | None = None
     direction: float | None = None
+    waypoints: tuple[tuple[float, float], ...] = ()
+    accel: float = bounded(0.3, gt=0.0, le=5.0, doc="route: acceleration at each waypoint (m/s²)")
 
     def __post_init__(self) -> None:
         self.build()  # an impossible combination is a configuration error, found at load time
 
     def build(self) -> Trajectory:
+        if self.kind == "route":
+            return RouteTrajectory(self.waypoints, speed=0.3 if self.speed is None else self.speed, accel=self.accel)
+        if self.waypoints:
+            raise ValueError(f"trajectory {self.kind!r} takes no waypoints (only kind = \"route\")")
         params = {k: v for k, v in asdict(self).items()
-                  if k not in ("kind", "start_delay_s") and v is not None}
+                  if k not in ("kind", "start_delay_s", "waypoints", "accel") and v is not None}
         try:
             return make_trajectory(self.kind, **params)
         except TypeError as exc:
@@ -136,6 +168,8 @@ class MworConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    lidar: LidarConfig | None = None
+    slam: SlamConfig = field(default_factory=SlamConfig)
 
 
 class MworDaemon(LifecycleDaemon[MworConfig]):
@@ -160,6 +194,9 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
             response_timeout_s=config.opencr.response_timeout_s,
             heartbeat_period_s=config.opencr.heartbeat_period_s, clock=self.clock.now)
         self.trajectory = config.trajectory.build()
+        #: tracking time (s): the configured duration, or a route's own
+        self.duration = (float(self.trajectory.duration) if config.trajectory.kind == "route"
+                         else config.trajectory.duration)
         self.controller = PITrackingController(
             PITrackingConfig(kp=config.control.kp, ki=config.control.ki,
                              integral_limit=config.control.integral_limit), config.geometry)
@@ -182,6 +219,20 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
         self._io_times: deque[float] = deque(maxlen=10_000)  # read + command (+ heartbeat) per cycle (s)
         self._cpu0 = time.process_time()
         self._wall0 = time.monotonic()
+        # mapping: present with a [lidar] table
+        self.lidar: LidarLink | None = None
+        self.slam: SlamWorker | None = None
+        self.fusion = PoseFusion(config.slam.correction)
+        self.history = OdometryHistory(config.slam.history_s, config.control.rate_hz)
+        self._odom_pose = np.zeros(3)
+        self._last_map_t: float | None = None
+        self.map_written: str | None = None
+        self.scans_short = 0
+
+    @property
+    def mapping(self) -> bool:
+        """Whether the daemon runs the LiDAR and the SLAM."""
+        return self.config.lidar is not None
 
     # --- lifecycle hooks ---------------------------------------------------------------------
     def loop_rate_hz(self) -> float:
@@ -207,12 +258,26 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
                 self.client.close()
                 self.clock.sleep(0.2)
         self.identity = identity
+        self._start_mapping()
         # np.percentile imports numpy.ma on its first call (20–40 ms here): paid now, not in the loop's
         # first health publication (the loop statistics' percentiles), where it overran a period.
         np.percentile(np.zeros(1), 50.0)
         self.log.info("OpenCR identified", extra={"model_number": identity.model_number,
                                                   "model_information": identity.model_information,
                                                   "firmware_version": identity.firmware_version})
+
+    def _start_mapping(self) -> None:
+        """Start the SLAM worker (before real-time scheduling is applied: it stays a normal, niced
+        process) and the LiDAR's supervisor thread."""
+        cfg = self.config
+        if cfg.lidar is None:
+            return
+        if cfg.slam.enabled and self.slam is None:
+            self.slam = SlamWorker(cfg.slam).start()
+        if self.lidar is None:
+            self.lidar = LidarLink(cfg.lidar, clock=self.clock.now).start()
+        self.log.info("mapping", extra={"lidar": cfg.lidar.port, "slam": cfg.slam.enabled,
+                                        "particles": cfg.slam.filter.particles})
 
     def on_activate(self) -> None:
         """Command zero velocity, enable torque, send the first heartbeat."""
@@ -246,7 +311,8 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
             self._t_start = now + self.config.trajectory.start_delay_s
         try:  # a reading that passed the CRC can still be implausible (NaN from a faulty IMU)
             yaw = yaw_from_quaternion(*state.imu.orientation_wxyz)
-            pose = self.odometry.update(np.array([w.position for w in state.wheels]), yaw)
+            odom = self.odometry.update(np.array([w.position for w in state.wheels]), yaw)
+            pose = self._fuse(now, odom)
             keep_going, command = self._command(now, pose)
         except ValueError as exc:
             self._read_failed(now, exc)
@@ -262,7 +328,86 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
             self._read_failed(now, exc)
         self.last_command = command
         self._log(now, state, pose, command, beat)
+        if self.mapping:
+            self._mapping_step(now)
         return keep_going
+
+    # --- mapping --------------------------------------------------------------------------------
+    def _fuse(self, now: float, odom: np.ndarray) -> np.ndarray:
+        """The pose the controller tracks: odometry, corrected by SLAM when mapping with ``slam.fuse``."""
+        odom = np.asarray(odom, dtype=np.float64)
+        dt = 0.0 if self._last_step is None else now - self._last_step
+        self._odom_pose = odom
+        if not self.mapping:
+            return odom
+        self.history.add(now, odom)
+        if not (self.config.slam.enabled and self.config.slam.fuse):
+            return odom
+        if self._t_start is None or now < self._t_start:  # the start hold: the map begins where the robot stands
+            return self.fusion.fused(odom)
+        return self.fusion.step(odom, dt)
+
+    def _mapping_step(self, now: float) -> None:
+        """Hand the newest scan (de-skewed by the odometry) to the worker; take the worker's results."""
+        assert self.lidar is not None
+        scan = self.lidar.poll()
+        cfg = self.config
+        if scan is not None and self.slam is not None:
+            if int(scan.valid.sum()) < cfg.slam.min_valid or not len(self.history):
+                self.scans_short += 1
+            else:
+                lc = cfg.lidar
+                assert lc is not None
+                node_poses = self.history.at(scan.times)
+                mid = len(scan.times) // 2
+                ref = node_poses[mid].copy()
+                ranges, bearings, valid = deskew_scan(scan.ranges, scan.angles, node_poses,
+                                                      np.array([lc.mount_x, lc.mount_y, lc.mount_yaw]), ref)
+                self.slam.submit(float(scan.times[mid]), ref, ranges, bearings, valid)
+        if self.slam is None:
+            return
+        for result in self.slam.poll():
+            accepted = result.matched and self.fusion.observe(result.odom, result.pose)
+            if self.telemetry is not None:
+                self.telemetry.log("/mwor/slam_pose", {
+                    "t_scan": result.t, "t_scan_wall": self.clock.wall() - (self.clock.now() - result.t),
+                    "pose": result.pose, "odometry": result.odom, "matched": result.matched,
+                    "accepted": accepted, "update_ms": result.update_ms, "n_eff": result.n_eff,
+                    "index": result.index, "correction": self.fusion.correction,
+                }, t=self.clock.wall())
+        m = self.slam.last_map
+        if m is not None and m[0] != self._last_map_t:
+            self._last_map_t = m[0]
+            if self.telemetry is not None:
+                self.telemetry.log("/mwor/map", {"t": m[0], "format": "png", "origin": m[2], "resolution": m[3],
+                                                 "image": base64.b64encode(m[1]).decode("ascii")},
+                                   t=self.clock.wall())
+
+    def mapping_fields(self) -> dict[str, Any]:
+        """The health file's LiDAR and SLAM fields (empty without a LiDAR)."""
+        if not self.mapping:
+            return {}
+        lidar = self.lidar
+        out: dict[str, Any] = {"lidar": None if lidar is None else lidar.state,
+                               "lidar_losses": None if lidar is None else lidar.losses}
+        if self.slam is not None:
+            out["slam"] = {**self.slam.stats(), "accepted": self.fusion.accepted, "refused": self.fusion.refused,
+                           "last_offset_m": round(self.fusion.last_offset_m, 4), "short_scans": self.scans_short}
+        return out
+
+    def _stop_mapping(self) -> None:
+        """Close the LiDAR; ask the worker for the final map (into ``slam.map_dir``) and stop it."""
+        if self.lidar is not None:
+            self.lidar.close()
+        if self.slam is not None:
+            cfg = self.config.slam
+            done = self.slam.finish(cfg.map_dir, cfg.finish_timeout_s)
+            if done is not None:
+                self.map_written = done.get("map")
+                if done.get("error"):
+                    self.log.error("the final map could not be written", extra={"error": done["error"]})
+                else:
+                    self.log.info("map written", extra=done)
 
     def on_deactivate(self) -> None:
         """Stop the wheels (three tries; a link already gone leaves them to the heartbeat rule)."""
@@ -276,6 +421,8 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
     def on_finalize(self) -> None:
         """Log the final figures (also to the health file) and close the port."""
         try:
+            if self.mapping:
+                self._stop_mapping()
             summary = self.summary()
             self.log.info("mwor stopped", extra=summary)
             if self.telemetry is not None:
@@ -291,8 +438,8 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
             phase = "waiting for the OpenCR"
         elif t is None or t < 0.0:
             phase = "holding the start"
-        elif t <= self.config.trajectory.duration:
-            phase = f"tracking {self.config.trajectory.kind} {t:.1f}/{self.config.trajectory.duration:g} s"
+        elif t <= self.duration:
+            phase = f"tracking {self.config.trajectory.kind} {t:.1f}/{self.duration:g} s"
         else:
             phase = f"done ({self.config.safety.when_done})"
         return {
@@ -301,6 +448,7 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
             "last_error": self.last_error,
             "tracking_error_m": None if self.last_command is None else float(np.hypot(*self.last_command.error[:2])),
             "cpu_percent": self.cpu_percent(),
+            **self.mapping_fields(),
         }
 
     def on_error(self, exc: Exception, phase: Phase) -> int:
@@ -323,7 +471,7 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
         t = now - self._t_start
         dt = 0.0 if self._last_step is None else now - self._last_step
         self._last_step = now
-        duration = self.config.trajectory.duration
+        duration = self.duration
         if t < 0.0:
             self._reference = Reference(self.trajectory.at(0.0).pose, np.zeros(3))
             return True, self.controller.update(pose, self._reference, 0.0)
@@ -416,6 +564,7 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
             "estimated_max_error_m": self._error_max if self._errors_n else None,
             "cpu_percent": self.cpu_percent(),
             "last_error": self.last_error,
+            **({"map": self.map_written, **self.mapping_fields()} if self.mapping else {}),
         }
 
     def _log(self, now: float, state: OpenCRState, pose: np.ndarray, command: TrackingCommand,
@@ -433,6 +582,7 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
             "imu_orientation_wxyz": state.imu.orientation_wxyz,
             "battery_voltage": state.battery.voltage,
             "pose": pose,
+            "odometry_pose": self._odom_pose,
         }, t=wall)
         t_traj = now - self._t_start if self._t_start is not None else 0.0
         ref = self._reference

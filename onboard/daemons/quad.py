@@ -271,12 +271,15 @@ class QuadMission:
         yield self.phase
 
     def _command(self, send: Any) -> None:
-        """A command in flight: unanswered because the link is down counts as an interruption."""
+        """A command in flight: unanswered while the link was down (now, or at any moment of its
+        attempts: a link back just before the last retry) counts as an interruption."""
+        started = time.monotonic()
         try:
             send()
         except (CommandError, MavlinkError) as exc:
-            if self.client.silence_s() > self.config.link.interruption_s:
-                raise LinkInterruptedError(f"{exc} (the autopilot silent for {self.client.silence_s():.2f} s)") from exc
+            silent = self.client.longest_silence_since(started)
+            if silent > self.config.link.interruption_s:
+                raise LinkInterruptedError(f"{exc} (the autopilot silent for {silent:.2f} s meanwhile)") from exc
             raise
 
     def _setpoint_at_rest(self, pose: Pose) -> Setpoint:
