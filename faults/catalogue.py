@@ -81,7 +81,7 @@ def _f(robot: str, name: str, description: str, kinds: tuple[tuple[str, Mapping[
 
 #: cpu-load: the perception of the robot computer (SegNet and lane inference at full rate, in
 #: processes of their own) runs beside the daemon for the whole cell.
-_CPU_LOAD = ("cpu_load", {"processes": 2.0})
+_CPU_LOAD = ("cpu_load", {"processes": 2.0, "nice": 10.0})
 #: stuck: the simulator holds the robot's body in place while everything else runs.
 _STUCK = ("body_stuck", {})
 

@@ -12,8 +12,8 @@ load: :func:`start_cpu_load` starts ``processes`` perception processes (default 
   ``jetbridge lanes`` builds it) on synthetic road frames of the pipeline's working size.
 
 Each infers in a loop as fast as it goes with onnxruntime's default thread count (one per core),
-under SCHED_BATCH (window parameter ``batch``, default 1; 0 leaves SCHED_OTHER), as perception is
-deployed: nice 0, the same CPU share as any other nice-0 task, so a daemon without real-time
+under SCHED_BATCH (window parameter ``batch``, default 1; 0 leaves SCHED_OTHER) at nice 10 (window
+parameter ``nice``, 0..19), as ``jetbridge deploy`` installs perception: a daemon without real-time
 scheduling still loses its deadlines to it, but it does not hold off the kernel's own nice-0 work
 (the tty layer's flip-buffer workers, which carry every serial byte: under a SCHED_OTHER load they
 wait up to ~4 ms, which no daemon priority can fix). It writes its status JSON every second
@@ -62,6 +62,8 @@ __all__ = ["LOAD_KINDS", "MIN_FPS", "SIMULATOR_PRIORITY", "STATUS_DIR", "cpu_loa
 
 LOAD_KINDS = ("segnet", "lanes")
 #: Frames/s below which a perception process counts as not having run.
+#: nice value of the load processes: perception below the kernel's own nice-0 work (tty workers).
+DEFAULT_NICE = 10
 MIN_FPS = 1.0
 #: Folder of a cell's output folder that holds the load's status files and logs.
 STATUS_DIR = "cpu_load"
@@ -77,11 +79,11 @@ def load_kinds(processes: int) -> list[str]:
     return [LOAD_KINDS[i % len(LOAD_KINDS)] for i in range(processes)]
 
 
-def _load_settings(plan: FaultPlan) -> tuple[int, str]:
-    """(processes, scheduling policy) of ``plan``'s cpu_load window; (0, "") without one."""
+def _load_settings(plan: FaultPlan) -> tuple[int, str, int]:
+    """(processes, scheduling policy, nice) of ``plan``'s cpu_load window; (0, "", 0) without one."""
     windows = [w for w in plan.windows if w.kind == "cpu_load"]
     if not windows:
-        return 0, ""
+        return 0, "", 0
     if len(windows) > 1:
         raise ValueError(f"fault plan {plan.name!r}: {len(windows)} cpu_load windows; the load is one window")
     value = windows[0].param("processes", 2.0)
@@ -90,7 +92,10 @@ def _load_settings(plan: FaultPlan) -> tuple[int, str]:
     batch = windows[0].param("batch", 1.0)
     if batch not in (0.0, 1.0):
         raise ValueError(f"fault plan {plan.name!r}: cpu_load batch must be 0 or 1, got {batch:g}")
-    return int(value), "batch" if batch else "other"
+    nice = windows[0].param("nice", float(DEFAULT_NICE))
+    if not (0 <= nice <= 19 and nice == int(nice)):
+        raise ValueError(f"fault plan {plan.name!r}: cpu_load nice must be an integer in 0..19, got {nice:g}")
+    return int(value), "batch" if batch else "other", int(nice)
 
 
 def start_cpu_load(out_dir: Path, plan: FaultPlan, *, timeout_s: float = 90.0) -> list[ManagedProcess]:
@@ -100,7 +105,7 @@ def start_cpu_load(out_dir: Path, plan: FaultPlan, *, timeout_s: float = 90.0) -
     Raises ProcessFailedError (every started process stopped) when one exits or ``timeout_s`` s pass
     first; ValueError for a bad window.
     """
-    count, policy = _load_settings(plan)
+    count, policy, nice = _load_settings(plan)
     folder = Path(out_dir).absolute() / STATUS_DIR
     folder.mkdir(parents=True, exist_ok=True)
     for stale in folder.iterdir():
@@ -116,7 +121,7 @@ def start_cpu_load(out_dir: Path, plan: FaultPlan, *, timeout_s: float = 90.0) -
         for i, kind in enumerate(kinds):
             stem = f"{i}_{kind}"
             argv = [sys.executable, "-m", "hil.cpu_load", "--kind", kind, "--status", str(folder / f"{stem}.json"),
-                    "--policy", policy]
+                    "--policy", policy, "--nice", str(nice)]
             procs.append(ManagedProcess(f"cpu-load {stem}", argv, folder / f"{stem}.log", cwd=root))
         deadline = time.monotonic() + timeout_s
         waiting = list(range(count))
@@ -247,10 +252,11 @@ def _write_status(path: Path, doc: dict[str, Any]) -> None:
 
 
 def run_load(kind: str, status_path: Path, *, model: str = "segnet_camvid", max_s: float | None = None,
-             policy: str = "batch") -> int:
+             policy: str = "batch", nice: int = 0) -> int:
     """Infer as fast as it goes until SIGTERM/SIGINT (or ``max_s`` s), writing the status file every
     second; 0 on a clean stop, 2 when the model cannot be loaded or a frame fails. ``policy``
-    "batch": SCHED_BATCH (set before the model's threads start, so they inherit it); "other": as is."""
+    "batch": SCHED_BATCH (set before the model's threads start, so they inherit it); "other": as is;
+    ``nice``: added to the process's nice value first (0..19)."""
     stop = {"flag": False}
 
     def _on_signal(signum: int, _frame: FrameType | None) -> None:
@@ -258,6 +264,8 @@ def run_load(kind: str, status_path: Path, *, model: str = "segnet_camvid", max_
 
     previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
+        if nice:
+            os.nice(nice)
         return _infer_loop(kind, status_path, model, max_s, stop, policy)
     finally:
         for sig, handler in previous.items():
@@ -324,9 +332,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-s", type=float, default=None, help="stop after this many seconds")
     parser.add_argument("--policy", choices=("batch", "other"), default="batch",
                         help="scheduling of the load: SCHED_BATCH (default) or left as it is")
+    parser.add_argument("--nice", type=int, choices=range(0, 20), default=0, metavar="0..19",
+                        help="added to the load's nice value (the cpu_load fault uses 10)")
     args = parser.parse_args(argv)
     args.status.parent.mkdir(parents=True, exist_ok=True)
-    return run_load(args.kind, args.status, model=args.model, max_s=args.max_s, policy=args.policy)
+    return run_load(args.kind, args.status, model=args.model, max_s=args.max_s, policy=args.policy,
+                    nice=args.nice)
 
 
 if __name__ == "__main__":

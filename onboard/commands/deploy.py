@@ -143,7 +143,7 @@ ROBOTS: dict[str, Profile] = {
     "lanes": Profile(
         "lanes", "lane detection: camera or video to lane geometry and departure warnings", control=False,
         watchdog_s=lambda cfg: math.ceil(max(5.0, cfg.source.frame_timeout_s + 2.0)),
-        stop_timeout_s=lambda cfg: 15.0, groups=("video",), memory_max="2G", nice=5, cpu_weight=50),
+        stop_timeout_s=lambda cfg: 15.0, groups=("video",), memory_max="2G", nice=10, cpu_weight=50),
 }
 
 
