@@ -948,6 +948,8 @@ def judge_setpoint_stream(rec: Record, windows: list[dict[str, Any]], p: QuadPar
             continue
         start = max(float(window["start_wall"]), t_off if t_off is not None else math.inf)
         end = min(float(window["end_wall"]), stream_end)
+        if not start < end:  # OFFBOARD never reached, or only after the window: no stream to judge in it
+            continue
         times = [r.t for r in rec.setpoints if start <= r.t < end and r.payload["outcome"] != "dropped"]
         edges = np.arange(start, end - 1.0 + 1e-9, 1.0)
         rates += [sum(1 for t in times if e <= t < e + 1.0) for e in edges]
