@@ -36,3 +36,19 @@ def _ordinary_scheduling() -> Iterator[None]:
         libc.munlockall()
     except (OSError, AttributeError):
         pass
+
+
+@pytest.fixture
+def published(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
+    """Every health document a HealthReporter writes during the test, in order."""
+    from onboard.runtime.health import HealthReporter
+
+    docs: list[dict] = []
+    original = HealthReporter._write
+
+    def spy(self: HealthReporter, doc: dict) -> None:
+        docs.append(doc)
+        original(self, doc)
+
+    monkeypatch.setattr(HealthReporter, "_write", spy)
+    return docs

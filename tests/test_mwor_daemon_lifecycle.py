@@ -23,7 +23,7 @@ from onboard.daemons.mwor import (
     TrajectoryConfig,
 )
 from onboard.runtime import lifecycle
-from onboard.runtime.health import HEALTH_STATES, HealthReporter
+from onboard.runtime.health import HEALTH_STATES
 from onboard.runtime.realtime import RealtimeConfig, RealtimeStatus
 from onboard.runtime.telemetry import read_telemetry
 from sim_backends.mwor_sim import LockstepMworSimulator
@@ -37,20 +37,6 @@ def lockstep() -> Iterator[tuple[SimClock, LockstepMworSimulator]]:
         yield clock, sim
     finally:
         sim.close()
-
-
-@pytest.fixture
-def published(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
-    """Every health document written, in order."""
-    docs: list[dict] = []
-    original = HealthReporter._write
-
-    def spy(self: HealthReporter, doc: dict) -> None:
-        docs.append(doc)
-        original(self, doc)
-
-    monkeypatch.setattr(HealthReporter, "_write", spy)
-    return docs
 
 
 class FakeRealtime:

@@ -19,7 +19,7 @@ from onboard.control.quad_commands import QuadCommandConfig
 from onboard.daemons import quad
 from onboard.daemons.quad import FlightConfig, LinkConfig, QuadConfig, QuadDaemon, QuadOutputConfig, run
 from onboard.runtime import lifecycle
-from onboard.runtime.health import HEALTH_STATES, HealthReporter
+from onboard.runtime.health import HEALTH_STATES
 from onboard.runtime.realtime import RealtimeConfig, RealtimeStatus
 from onboard.runtime.telemetry import read_telemetry
 from sim_backends.quad import AutopilotConfig, PointMassVehicle, SimulatedAutopilot
@@ -40,20 +40,6 @@ def autopilot() -> Iterator[tuple[SimulatedAutopilot, PointMassVehicle, int]]:
     stop.set()
     thread.join(2.0)
     pilot.close()
-
-
-@pytest.fixture
-def published(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
-    """Every health document written, in order."""
-    docs: list[dict] = []
-    original = HealthReporter._write
-
-    def spy(self: HealthReporter, doc: dict) -> None:
-        docs.append(doc)
-        original(self, doc)
-
-    monkeypatch.setattr(HealthReporter, "_write", spy)
-    return docs
 
 
 def _states(docs: list[dict]) -> list[str]:

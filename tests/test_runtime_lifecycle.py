@@ -16,7 +16,7 @@ from core.clock import SimClock
 from onboard.runtime import lifecycle
 from onboard.runtime.config import load_config
 from onboard.runtime.daemon import OutputConfig
-from onboard.runtime.health import HEALTH_STATES, HealthReporter
+from onboard.runtime.health import HEALTH_STATES
 from onboard.runtime.lifecycle import LifecycleDaemon, LifecycleError
 from onboard.runtime.loop import LoopTick
 from onboard.runtime.realtime import RealtimeConfig, RealtimeStatus
@@ -71,20 +71,6 @@ class Toy(LifecycleDaemon[ToyConfig]):
 
     def health_fields(self) -> dict[str, Any]:
         return {"ticks": len(self.ticks)}
-
-
-@pytest.fixture
-def published(monkeypatch: pytest.MonkeyPatch) -> list[dict]:
-    """Every health document written, in order."""
-    docs: list[dict] = []
-    original = HealthReporter._write
-
-    def spy(self: HealthReporter, doc: dict) -> None:
-        docs.append(doc)
-        original(self, doc)
-
-    monkeypatch.setattr(HealthReporter, "_write", spy)
-    return docs
 
 
 def _states(docs: list[dict]) -> list[str]:
