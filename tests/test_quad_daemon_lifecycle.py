@@ -3,6 +3,7 @@ link's threads before the mission, a signal that lands, and the exit codes of a 
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -94,6 +95,29 @@ def test_mission_goes_through_the_lifecycle_with_realtime_on_the_link_threads(
         ["inactive", "active", "deactivating", "finalized"]
     assert any(r.topic == "/quad/summary" for r in records)
     assert (tmp_path / "tlog" / "flight.tlog").stat().st_size > 0
+
+
+def test_the_mission_pings_the_watchdog_from_inside_its_phases(autopilot, tmp_path: Path,
+                                                               published: list[dict]) -> None:
+    """The unit's 3 s watchdog holds only if no phase (the autopilot wait, the takeoff, a command's
+    settle, the landing) goes long without a ping: the longest gap while active stays near the
+    0.25 s sleep slice, far below the phases themselves (seconds)."""
+    pilot, vehicle, port = autopilot
+    daemon = QuadDaemon(_config(port, tmp_path, ("forward",)))
+    pings: list[tuple[float, str]] = []
+
+    def alive() -> None:
+        pings.append((time.monotonic(), daemon.mission.phase if daemon.mission is not None else ""))
+
+    daemon.watchdog_alive = alive  # type: ignore[method-assign]
+    t0 = time.monotonic()
+    assert daemon.run() == 0
+    assert vehicle.state().landed and not pilot.armed
+    active = [t for t, phase in pings if phase not in ("", "starting")]
+    assert active[-1] - active[0] > 2.0  # the mission took seconds: the gaps below are inside phases
+    gaps = [b - a for a, b in itertools.pairwise(active)]
+    assert max(gaps) < 0.6, (max(gaps), time.monotonic() - t0)
+    assert {"taking off", "command 1/1: forward", "landed"} <= {phase for _, phase in pings}
 
 
 def test_sigterm_in_flight_lands_and_exits_0(autopilot, tmp_path: Path) -> None:

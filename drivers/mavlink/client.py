@@ -257,6 +257,10 @@ class MavlinkClient(DriverClient):
         self._peer_filter: UdpPeerFilter | None = None
         self.statustexts: deque[tuple[float, int, str]] = deque(maxlen=100)
         self._connection_error: str | None = None
+        #: Called about every 50 ms while a call blocks waiting for the autopilot (heartbeats,
+        #: positions, modes, parameters, each COMMAND_ACK): a service watchdog's ping, so a
+        #: bounded wait is not taken for a stalled caller.
+        self.on_wait: Callable[[], None] | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> Self:
@@ -527,6 +531,8 @@ class MavlinkClient(DriverClient):
         deadline = time.monotonic() + timeout
         with self._state_lock:
             while not predicate():
+                if self.on_wait is not None:
+                    self.on_wait()
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise MavlinkError(f"timed out after {timeout:.1f} s waiting for {what}")
@@ -597,10 +603,12 @@ class MavlinkClient(DriverClient):
                         self.stats.command_round_trips.append(round_trip)
                         self._raise_for_result(name, command, int(message.result))
                         return round_trip
+                    if self.on_wait is not None:
+                        self.on_wait()
                     left = deadline - time.monotonic()
                     if left <= 0:
                         break
-                    self._state_lock.wait(left)
+                    self._state_lock.wait(min(left, 0.05))
             log.warning("no COMMAND_ACK for %s (attempt %d of %d)", name, attempt + 1, retries,
                         extra={"command": name})
         raise CommandTimeoutError(f"{name}: no COMMAND_ACK after {retries} sends of {timeout:.2f} s", command, None)

@@ -113,14 +113,6 @@ FLIGHT_CONTROLLER = UdevDevice(
 _SLACK_S = 10.0
 
 
-def _quad_phase_s(cfg: Any) -> float:
-    """The longest mission phase of the quad (s): each step is a whole phase, bounded by its timeouts."""
-    link, flight = cfg.link, cfg.flight
-    commands = link.command_timeout_s * link.command_retries
-    return max(link.autopilot_timeout_s + link.position_timeout_s + commands,
-               flight.takeoff_timeout_s + commands, flight.land_timeout_s + commands)
-
-
 ROBOTS: dict[str, Profile] = {
     "mwor": Profile(
         "mwor", "Mecanum base: OpenCR link, odometry, PI trajectory tracking", control=True,
@@ -129,7 +121,7 @@ ROBOTS: dict[str, Profile] = {
         udev=(OPENCR, RPLIDAR), devices=("dev-opencr.device",), memory_max="2G"),
     "quad": Profile(
         "quad", "quadrotor: MAVLink link to the flight controller, the mission in offboard", control=True,
-        watchdog_s=lambda cfg: math.ceil(_quad_phase_s(cfg) + _SLACK_S),
+        watchdog_s=lambda cfg: 3.0,
         stop_timeout_s=lambda cfg: math.ceil(cfg.flight.land_timeout_s
                                              + cfg.link.command_timeout_s * cfg.link.command_retries + _SLACK_S),
         endpoints=(("link", "connection", "/dev/flightcontroller,921600", True),),

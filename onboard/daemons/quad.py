@@ -78,6 +78,12 @@ from onboard.runtime.realtime import RealtimeConfig
 from onboard.runtime.telemetry import TelemetryWriter
 
 log = get_logger("jetbridge.quad")
+_SLEEP_SLICE_S = 0.25  # longest sleep between two watchdog pings in a mission wait (s)
+_POLL_S = 0.05  # poll period of waits a stop request does not end (s)
+
+
+def _nothing() -> None:
+    """The default ``alive`` hook: no watchdog to ping."""
 MAV_LANDED_STATE_ON_GROUND = 1
 EXIT_OK, EXIT_ERROR, EXIT_OUTPUTS, EXIT_NO_AUTOPILOT, EXIT_NOT_ACCEPTED = 0, 1, 2, 3, 4
 EXIT_CONTROL_LOST, EXIT_LINK_NOT_BACK, EXIT_TAKEOFF_FAILED = 5, 6, 7
@@ -177,11 +183,13 @@ class QuadMission:
     each change of ``phase`` (the daemon publishes its health there)."""
 
     def __init__(self, config: QuadConfig, client: MavlinkClient, telemetry: TelemetryWriter | None = None,
-                 on_phase: Callable[[str], None] | None = None) -> None:
+                 on_phase: Callable[[str], None] | None = None, alive: Callable[[], None] | None = None) -> None:
         self.config = config
         self.client = client
         self.telemetry = telemetry
         self.on_phase = on_phase
+        #: Called in every wait and period of the mission (the service watchdog's ping).
+        self.alive = alive if alive is not None else _nothing
         self.results: list[CommandResult] = []
         self.phase = "starting"
         self.hover_height_errors: list[float] = []
@@ -227,8 +235,20 @@ class QuadMission:
             self.on_phase(phase)
 
     def _sleep(self, seconds: float) -> None:
-        if self._abort.wait(seconds):
-            raise Aborted("stop requested")
+        """Sleep ``seconds`` (in slices of at most 0.25 s, each one a watchdog ping); ``Aborted`` on a stop."""
+        end = time.monotonic() + seconds
+        while True:
+            self.alive()
+            left = end - time.monotonic()
+            if left <= 0.0:
+                return
+            if self._abort.wait(min(left, _SLEEP_SLICE_S)):
+                raise Aborted("stop requested")
+
+    def _pause(self) -> None:
+        """One poll period of a wait that a stop request does not end (landing, link back)."""
+        self.alive()
+        time.sleep(_POLL_S)
 
     # -- the mission -------------------------------------------------------------------------
     def run(self) -> None:
@@ -347,7 +367,7 @@ class QuadMission:
             if time.monotonic() > deadline:
                 raise LinkLostError(f"not landed and disarmed within {self.config.flight.land_timeout_s:.0f} s"
                                     + ("" if self.client.link_alive() else " (the link is lost)"))
-            time.sleep(0.05)
+            self._pause()
         self._set_phase("landed")
         self._event("landed")
 
@@ -364,7 +384,7 @@ class QuadMission:
             if time.monotonic() > deadline:
                 self._event("link not back", waited_s=self.config.flight.land_timeout_s)
                 return EXIT_LINK_NOT_BACK
-            time.sleep(0.05)
+            self._pause()
         self._set_phase("control lost: landing")
         try:
             landed = client.landed_state() == MAV_LANDED_STATE_ON_GROUND
@@ -454,7 +474,9 @@ class QuadDaemon(LifecycleDaemon[QuadConfig]):
             except ValueError as exc:
                 raise LifecycleError(f"link configuration: {exc}", EXIT_OUTPUTS) from exc
             self.client = MavlinkClient(link)
-        self.mission = QuadMission(cfg, self.client, self.telemetry, on_phase=self._on_phase)
+        self.mission = QuadMission(cfg, self.client, self.telemetry, on_phase=self._on_phase,
+                                   alive=self.watchdog_alive)
+        self.client.on_wait = self.watchdog_alive
         self.client.open()
 
     def on_activate(self) -> None:
