@@ -44,7 +44,6 @@ from hil.process import (
     ManagedProcess,
     ProcessFailedError,
     check_alive,
-    process_cpu_seconds,
     read_json,
     stop_all,
     wait_for_endpoints,
@@ -441,9 +440,11 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
         harness.wait_active(run)
         progress(f"[{spec.name}] daemon active" + ("" if spec.control == "none" else f" (control: {spec.control})"))
         harness.start_scenario(run)
-        cpu0, wall0 = process_cpu_seconds(run.daemon.pid), time.monotonic()
+        cpu0, wall0 = run.daemon.cpu_seconds(), time.monotonic()
         harness.run_scenario(run)
-        cpu1, wall1 = process_cpu_seconds(run.daemon.pid), time.monotonic()
+        cpu1, wall1 = run.daemon.cpu_seconds(), time.monotonic()
+        if run.daemon.exited_at is not None:  # a daemon that ends its mission: its CPU over its life
+            wall1 = min(wall1, run.daemon.exited_at)
         harness.stop(run)
         _stop_loads(run)
         result.figures = harness.judge(run)

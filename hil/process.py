@@ -40,16 +40,45 @@ class ManagedProcess:
             env={**os.environ, **(env or {})}, cwd=cwd, start_new_session=True,
         )
         _LIVE.append(self)
+        #: User + system CPU time (s) of the whole process, from the kernel's rusage when it was reaped.
+        self.cpu_at_exit_s: float | None = None
+        #: When the harness saw the process gone (monotonic s), None while it runs.
+        self.exited_at: float | None = None
 
     @property
     def pid(self) -> int:
         return self.proc.pid
 
+    def _poll(self) -> int | None:
+        """The exit code once the process has ended, else None. Reaps it with ``wait4`` so its CPU
+        time survives it (``/proc`` forgets a reaped process)."""
+        if self.proc.returncode is not None:
+            return self.proc.returncode
+        try:
+            pid, status, usage = os.wait4(self.proc.pid, os.WNOHANG)
+        except ChildProcessError:  # reaped elsewhere
+            return self.proc.poll()
+        if pid == 0:
+            return None
+        self.cpu_at_exit_s = usage.ru_utime + usage.ru_stime
+        self.exited_at = time.monotonic()
+        self.proc.returncode = os.waitstatus_to_exitcode(status)
+        return self.proc.returncode
+
     def alive(self) -> bool:
-        return self.proc.poll() is None
+        return self._poll() is None
 
     def returncode(self) -> int | None:
-        return self.proc.poll()
+        return self._poll()
+
+    def cpu_seconds(self) -> float | None:
+        """User + system CPU time (s) of the process so far: from ``/proc`` while it runs, from its
+        rusage once it has exited; None when neither is available."""
+        if self._poll() is None:
+            value = process_cpu_seconds(self.proc.pid)
+            if value is not None or self._poll() is None:
+                return value
+        return self.cpu_at_exit_s
 
     def log_tail(self, lines: int = 30) -> str:
         try:
@@ -68,16 +97,26 @@ class ManagedProcess:
         if self.alive():
             self._signal_group(signal.SIGTERM)
             try:
-                self.proc.wait(timeout)
+                self._wait_code(timeout)
             except subprocess.TimeoutExpired:
                 self._signal_group(signal.SIGKILL)
-                self.proc.wait(5.0)
+                self._wait_code(5.0)
         # Whatever the leader left in its group goes too.
         self._signal_group(signal.SIGKILL)
         return self.wait(0.0)
 
+    def _wait_code(self, timeout: float | None) -> int:
+        """Wait up to ``timeout`` s (None: for ever) for the exit; its code (``TimeoutExpired`` if still running)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while (code := self._poll()) is None:
+            if deadline is not None and time.monotonic() >= deadline:
+                raise subprocess.TimeoutExpired(self.argv, timeout or 0.0)
+            time.sleep(0.01)
+        return code
+
     def wait(self, timeout: float | None) -> int:
-        code = self.proc.wait(timeout)
+        """Wait as :meth:`_wait_code`, then close the log and forget the process."""
+        code = self._wait_code(timeout)
         if not self._log.closed:
             self._log.close()
         if self in _LIVE:

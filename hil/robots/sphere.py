@@ -62,7 +62,7 @@ from faults.catalogue import fault_plan
 from faults.plans import FaultPlan
 from hil.engine import CellRun, CellSpecError, RobotHarness
 from hil.judging import command_period_figures, period_errors_ms
-from hil.process import ProcessFailedError, process_cpu_seconds, read_json
+from hil.process import ProcessFailedError, read_json
 from hil.report import Figure
 from onboard.control.sphere_paths import ReferencePath, make_path
 from onboard.daemons.sphere import (
@@ -652,7 +652,7 @@ class SphereHarness(RobotHarness):
     def run_scenario(self, run: CellRun) -> None:
         d, p = definition(run.spec.scenario, run.params), run.params
         assert run.t_start is not None and run.daemon is not None
-        run.extra["cpu0"] = (process_cpu_seconds(run.daemon.pid), time.monotonic())
+        run.extra["cpu0"] = (run.daemon.cpu_seconds(), time.monotonic())
         if d.kill:
             self._wait(run, run.t_start + p.kill_after_s)
             self._note_cpu(run)
@@ -674,7 +674,7 @@ class SphereHarness(RobotHarness):
 
     def _note_cpu(self, run: CellRun) -> None:
         cpu0, t0 = run.extra.get("cpu0", (None, None))
-        cpu1 = process_cpu_seconds(run.daemon.pid) if run.daemon is not None else None
+        cpu1 = run.daemon.cpu_seconds() if run.daemon is not None else None
         if cpu0 is not None and cpu1 is not None and t0 is not None and time.monotonic() > t0:
             run.extra["daemon_cpu_percent"] = 100.0 * (cpu1 - cpu0) / (time.monotonic() - t0)
 
