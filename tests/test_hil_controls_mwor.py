@@ -57,11 +57,17 @@ def test_every_control_fails_a_tracking_and_a_fault_cell(tmp_path: Path, control
 @pytest.mark.slow
 @pytest.mark.parametrize("control", CONTROLS)
 def test_every_control_fails_every_scenario_and_fault(tmp_path: Path, control: str) -> None:
-    """The exhaustive sweep: every scenario × fault with each control fails (none with an error)."""
+    """The exhaustive sweep: every scenario × fault that can apply (the harness says why a pair cannot)
+    with each control fails (none with an error)."""
     harness = load_harness("mwor")
+    cells = 0
     for scenario in harness.scenarios:
         for fault in harness.fault_names():
+            if harness.not_applicable(scenario, fault) is not None:
+                continue
+            cells += 1
             result = _run(tmp_path, scenario, fault, control)
             assert result.error is None, (scenario, fault, result.error)
             assert not result.verdict_without_expectation, (scenario, fault)
             assert _failed(result) & {"rms_position_error", "path_progress"}, (scenario, fault, result.failures())
+    assert cells >= len(harness.scenarios) * 2  # the LiDAR faults skip the tracking scenarios, not everything
