@@ -14,7 +14,8 @@ by the video's clock.
 Outputs per frame: ``/lanes/frame`` in the telemetry log (MCAP; geometry, offset, radius,
 confidence, departure state, offset rate, TTLC, stage times, dropped-frame count), the same as a
 JSON line in ``output.jsonl``, an overlay video (``output.overlay_video``), and ``/lanes/departure``
-at every change of the warning. The health file carries frames, drops, the processing rate,
+at every change of the warning; ``/lanes/image`` (the frame as JPEG, Foxglove CompressedImage) at
+``output.foxglove_image_hz``. The health file carries frames, drops, the processing rate,
 the latency (p50/p95 of the last frames) and the warning. It runs on the one daemon lifecycle
 (``onboard.runtime.lifecycle``: configuring → inactive → active → deactivating → finalized, or
 fault), paced by its source. SIGTERM/SIGINT stop it cleanly (outputs closed, health
@@ -41,10 +42,12 @@ from core.jsonutil import to_jsonable
 from core.logging import get_logger
 from onboard.perception.lanes.departure import DepartureState
 from onboard.perception.lanes.pipeline import LanePipeline, LaneResult, LanesConfig, LanesSetupError, frame_record
+from onboard.runtime import foxglove
 from onboard.runtime.config import bounded
 from onboard.runtime.daemon import OutputConfig, module_cli
 from onboard.runtime.lifecycle import LifecycleDaemon, Phase
 from onboard.runtime.loop import LoopTick
+from onboard.runtime.metrics import MetricsConfig, MetricsSample
 
 log = get_logger("jetbridge.lanes")
 
@@ -82,11 +85,16 @@ class SourceConfig:
 @dataclass(frozen=True)
 class LanesOutputConfig(OutputConfig):
     """Where the telemetry log (MCAP), the health file, the frame records (JSON lines) and the
-    overlay video (mp4v, at ``overlay_fps`` or the source's rate) go; unset = not written."""
+    overlay video (mp4v, at ``overlay_fps`` or the source's rate) go; unset = not written. The camera
+    frames on ``/lanes/image`` (Foxglove CompressedImage, JPEG): at most ``foxglove_image_hz`` of the
+    source's time, scaled down to ``foxglove_image_width`` px, at JPEG ``foxglove_image_quality``."""
 
     jsonl: Path | None = None
     overlay_video: Path | None = None
     overlay_fps: float | None = bounded(None, gt=0.0, le=1000.0, doc="overlay video rate (Hz)")
+    foxglove_image_hz: float = bounded(2.0, gt=0.0, le=1000.0, doc="camera frames on /lanes/image (Hz)")
+    foxglove_image_width: int = bounded(640, ge=16, le=8192, doc="/lanes/image frames wider are scaled down (px)")
+    foxglove_image_quality: int = bounded(70, ge=1, le=100, doc="/lanes/image JPEG quality")
 
 
 @dataclass(frozen=True)
@@ -94,6 +102,7 @@ class LanesDaemonConfig:
     source: SourceConfig = field(default_factory=SourceConfig)
     lanes: LanesConfig = field(default_factory=LanesConfig)
     output: LanesOutputConfig = field(default_factory=LanesOutputConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
 
 
 # ---------------------------------------------------------------------------------- the source
@@ -256,7 +265,9 @@ class LanesDaemon(LifecycleDaemon[LanesDaemonConfig]):
         self._t0 = time.monotonic()
         self._cpu0 = time.process_time()
         self._last_result: LaneResult | None = None
+        self._last_frame_at: float | None = None  # monotonic s
         self._waited = 0.0
+        self._image_gate = foxglove.RateGate(config.output.foxglove_image_hz)
 
     # ------------------------------------------------------------------------------ lifecycle
     def on_configure(self) -> None:
@@ -336,6 +347,15 @@ class LanesDaemon(LifecycleDaemon[LanesDaemonConfig]):
     def health_fields(self) -> dict[str, Any]:
         return self.summary() if self._reader is not None else {}
 
+    def metrics_sample(self, sample: MetricsSample) -> None:
+        """At a scrape: frames processed and dropped, warnings raised, the age (s) of the last
+        frame processed."""
+        sample.counter("frames_processed", "Frames run through the lane pipeline.", self.frames)
+        sample.counter("frames_dropped", "Frames dropped behind a slower pipeline.", self.dropped)
+        sample.counter("departure_warnings", "Lane departure warnings raised.", sum(self.warnings.values()))
+        last = self._last_frame_at
+        sample.sensor_age("camera", None if last is None else time.monotonic() - last)
+
     def on_error(self, exc: Exception, phase: Phase) -> int:
         if isinstance(exc, LanesSetupError):
             self.last_error = str(exc)
@@ -367,17 +387,34 @@ class LanesDaemon(LifecycleDaemon[LanesDaemonConfig]):
         self.found += int(result.frame.found)
         self._latency.append(result.timings_ms["total"])
         self._last_result = result
+        self._last_frame_at = time.monotonic()
+        metrics = self.metrics
+        if metrics is not None:
+            metrics.observe_latency("pipeline", 1e-3 * result.timings_ms["total"])
+            model_ms = result.timings_ms.get("inference")
+            if model_ms is not None:
+                metrics.observe_latency("model", 1e-3 * model_ms)
         wall = time.time()
         record = {"seq": self.frames, "source_frame": frame.index, "t_s": frame.t_s, "dropped": frame.dropped,
                   **frame_record(result)}
         if self.telemetry is not None:
             self.telemetry.log("/lanes/frame", record, t=wall)
+            if self.config.output.foxglove_topics and self._image_gate.due(frame.t_s):
+                self._publish_image(frame, wall)
         if self.jsonl is not None:
             self.jsonl.write(json.dumps(to_jsonable({"time": round(wall, 6), **record}), allow_nan=False) + "\n")
         if result.departure.changed:
             self._departure_event(result, frame)
         if self.config.output.overlay_video is not None:
             self._write_overlay(frame.rgb, result)
+
+    def _publish_image(self, frame: CapturedFrame, wall: float) -> None:
+        """``/lanes/image``: the camera frame as a Foxglove CompressedImage (JPEG) in the camera frame."""
+        assert self.telemetry is not None
+        out = self.config.output
+        foxglove.publish(self.telemetry, "/lanes/image", "foxglove.CompressedImage",
+                         foxglove.jpeg_image(wall, foxglove.FRAME_CAMERA, frame.rgb, quality=out.foxglove_image_quality,
+                                             max_width=out.foxglove_image_width), wall)
 
     def _departure_event(self, result: LaneResult, frame: CapturedFrame) -> None:
         status = result.departure

@@ -26,9 +26,11 @@ thread with a backoff, so an unplugged LiDAR never stops the loop), runs FastSLA
 in a worker process behind a bounded queue (``[slam]``), and tracks on the odometry corrected by the
 SLAM pose (a complementary correction bounded per step, ``[slam.correction]``). It logs
 ``/mwor/slam_pose`` per SLAM result and ``/mwor/map`` (the planning map, PNG) every
-``slam.map_period_s``, and writes ``map.pgm`` + ``map.yaml`` (ROS map_server) and ``trajectory.tum``
-into ``slam.map_dir`` on exit. Without the table: no LiDAR, odometry alone, as before. While the
-LiDAR is lost the daemon keeps driving on odometry (and the last correction).
+``slam.map_period_s`` (and, in Foxglove's schemas, ``/mwor/scan``, ``/mwor/pose_slam``, ``/mwor/grid``;
+``/mwor/pose`` and ``/tf`` with or without a LiDAR: docs/telemetry.md), and writes ``map.pgm`` +
+``map.yaml`` (ROS map_server) and ``trajectory.tum`` into ``slam.map_dir`` on exit. Without the table:
+no LiDAR, odometry alone, as before. While the LiDAR is lost the daemon keeps driving on odometry
+(and the last correction).
 
 Scheduling: ``[realtime]`` (:class:`onboard.runtime.realtime.RealtimeConfig`; default SCHED_FIFO
 priority 50, locked memory, a 0.5 ms interpreter switch interval) is applied by the lifecycle
@@ -66,6 +68,7 @@ import numpy as np
 
 from core.clock import Clock
 from drivers.base import DriverError, LinkLostError
+from drivers.lidar import LidarScan
 from drivers.opencr import DeviceIdentity, OpenCRClient, OpenCRError, OpenCRState
 from onboard.control.mecanum import MecanumGeometry
 from onboard.control.pi_tracking import PITrackingConfig, PITrackingController, TrackingCommand
@@ -81,10 +84,12 @@ from onboard.daemons.mwor_mapping import (
     deskew_scan,
 )
 from onboard.navigation.odometry import WheelImuOdometry, yaw_from_quaternion
+from onboard.runtime import foxglove
 from onboard.runtime.config import bounded
 from onboard.runtime.daemon import OutputConfig
 from onboard.runtime.lifecycle import LifecycleDaemon, Phase
 from onboard.runtime.loop import LoopTick
+from onboard.runtime.metrics import MetricsConfig, MetricsSample
 from onboard.runtime.realtime import RealtimeConfig
 
 __all__ = ["ControlConfig", "LidarConfig", "MworConfig", "MworDaemon", "OpenCRLinkConfig", "OutputConfig",
@@ -168,6 +173,7 @@ class MworConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
     lidar: LidarConfig | None = None
     slam: SlamConfig = field(default_factory=SlamConfig)
 
@@ -228,6 +234,7 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
         self._last_map_t: float | None = None
         self.map_written: str | None = None
         self.scans_short = 0
+        self._foxglove_pose: foxglove.PosePublisher | None = None
 
     @property
     def mapping(self) -> bool:
@@ -352,6 +359,8 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
         assert self.lidar is not None
         scan = self.lidar.poll()
         cfg = self.config
+        if scan is not None and self.telemetry is not None and cfg.output.foxglove_topics:
+            self._publish_scan(scan)
         if scan is not None and self.slam is not None:
             if int(scan.valid.sum()) < cfg.slam.min_valid or not len(self.history):
                 self.scans_short += 1
@@ -375,6 +384,8 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
                     "accepted": accepted, "update_ms": result.update_ms, "n_eff": result.n_eff,
                     "index": result.index, "correction": self.fusion.correction,
                 }, t=self.clock.wall())
+                if self.config.output.foxglove_topics:
+                    self._publish_slam_pose(result.t, result.pose)
         m = self.slam.last_map
         if m is not None and m[0] != self._last_map_t:
             self._last_map_t = m[0]
@@ -382,6 +393,8 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
                 self.telemetry.log("/mwor/map", {"t": m[0], "format": "png", "origin": m[2], "resolution": m[3],
                                                  "image": base64.b64encode(m[1]).decode("ascii")},
                                    t=self.clock.wall())
+                if self.config.output.foxglove_topics and self.slam.last_map_cells is not None:
+                    self._publish_grid(*self.slam.last_map_cells, m[2], m[3])
 
     def mapping_fields(self) -> dict[str, Any]:
         """The health file's LiDAR and SLAM fields (empty without a LiDAR)."""
@@ -451,6 +464,17 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
             **self.mapping_fields(),
         }
 
+    def metrics_sample(self, sample: MetricsSample) -> None:
+        """At a scrape: the OpenCR link (and the LiDAR's), the velocity commands written, the age of
+        the last state read (s)."""
+        sample.link("opencr", self.link_up, self.link_losses)
+        sample.commands_sent(self.commands_sent, "body_velocity")
+        read_at = self._last_read_at
+        sample.sensor_age("opencr_state", None if read_at is None else self.clock.now() - read_at)
+        lidar = self.lidar
+        if lidar is not None:
+            sample.link("lidar", lidar.state == "up", lidar.losses)
+
     def on_error(self, exc: Exception, phase: Phase) -> int:
         """3 for the OpenCR unavailable (a driver error out of a hook), 2 for outputs that cannot
         be written, 1 for anything else (logged with its traceback)."""
@@ -496,6 +520,7 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
         the link itself is gone (LinkLostError)."""
         self.failures += 1
         self.last_error = f"{type(exc).__name__}: {exc}"
+        self.count_error("implausible_state" if isinstance(exc, ValueError) else "opencr_transaction")
         self.log.warning("OpenCR transaction failed", extra={"error": self.last_error, "consecutive": self.failures})
         self._best_effort_stop()
         gone = isinstance(exc, LinkLostError)
@@ -596,6 +621,44 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
             "saturation_scale": command.saturation_scale,
             "heartbeat": heartbeat,
         }, t=wall)
+        if self.config.output.foxglove_topics:
+            self._publish_pose(now, wall, pose)
+
+    # --- Foxglove topics (docs/telemetry.md, "Foxglove topics") ---------------------------------
+    def _publish_pose(self, now: float, wall: float, pose: np.ndarray) -> None:
+        """``/mwor/pose`` and ``/tf`` (world → base_link, base_link → laser) at ``output.foxglove_pose_hz``."""
+        assert self.telemetry is not None
+        if self._foxglove_pose is None:
+            lc = self.config.lidar
+            static = [] if lc is None else [(foxglove.FRAME_BASE, foxglove.FRAME_LASER, (lc.mount_x, lc.mount_y, 0.0),
+                                             foxglove.quaternion(yaw=lc.mount_yaw))]
+            self._foxglove_pose = foxglove.PosePublisher(self.telemetry, "/mwor/pose",
+                                                         self.config.output.foxglove_pose_hz, static=static)
+        self._foxglove_pose.update(now, wall, float(pose[0]), float(pose[1]), yaw=float(pose[2]))
+
+    def _publish_scan(self, scan: LidarScan) -> None:
+        """``/mwor/scan``: the revolution as a LaserScan in the laser frame, stamped at its middle node."""
+        assert self.telemetry is not None
+        wall = self.clock.wall() - (self.clock.now() - float(scan.times[len(scan.times) // 2]))
+        foxglove.publish(self.telemetry, "/mwor/scan", "foxglove.LaserScan",
+                         foxglove.laser_scan(wall, foxglove.FRAME_LASER, scan.bearings, scan.ranges, scan.qualities),
+                         wall)
+
+    def _publish_slam_pose(self, t_scan: float, pose: np.ndarray) -> None:
+        """``/mwor/pose_slam``: the SLAM filter's pose at its scan's time."""
+        assert self.telemetry is not None
+        wall = self.clock.wall() - (self.clock.now() - t_scan)
+        foxglove.publish(self.telemetry, "/mwor/pose_slam", "foxglove.PoseInFrame",
+                         foxglove.pose_in_frame(wall, foxglove.FRAME_WORLD, float(pose[0]), float(pose[1]),
+                                                yaw=float(pose[2])), wall)
+
+    def _publish_grid(self, cells: str, columns: int, origin: list[float], resolution: float) -> None:
+        """``/mwor/grid``: the planning map as a Foxglove Grid (RGBA cells, unknown transparent; the worker
+        built them)."""
+        assert self.telemetry is not None
+        wall = self.clock.wall()
+        foxglove.publish(self.telemetry, "/mwor/grid", "foxglove.Grid",
+                         foxglove.grid(wall, foxglove.FRAME_WORLD, cells, columns, origin, resolution), wall)
 
 
 def run(config: MworConfig, clock: Clock | None = None) -> int:

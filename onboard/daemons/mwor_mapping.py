@@ -452,6 +452,7 @@ def _worker_main(cfg: SlamConfig, inbox: Any, outbox: Any) -> None:  # pragma: n
 
     from onboard.navigation.slam.fastslam import FastSlam
     from onboard.navigation.slam.mapio import map_image, write_map, write_tum
+    from onboard.runtime.foxglove import map_image_cells
 
     # the daemon decides when the worker ends (a SIGTERM to the process group must not lose the map); a
     # worker whose daemon is gone ends by itself
@@ -495,7 +496,8 @@ def _worker_main(cfg: SlamConfig, inbox: Any, outbox: Any) -> None:  # pragma: n
             if slam.map is not None and t - last_map >= cfg.map_period_s:
                 last_map = t
                 img, origin = map_image(slam.map)
-                outbox.put(("map", t, _encode_png(img), [float(origin[0]), float(origin[1])], slam.map.res))
+                outbox.put(("map", t, _encode_png(img), [float(origin[0]), float(origin[1])], slam.map.res,
+                            map_image_cells(img)))
         elif kind == "finish":
             _, map_dir = msg
             out: dict[str, Any] = {"scans": index}
@@ -528,6 +530,8 @@ class SlamWorker:
         self.results = 0
         self.update_ms: deque[float] = deque(maxlen=10_000)
         self.last_map: tuple[float, bytes, list[float], float] | None = None
+        #: the same map as a Foxglove Grid's RGBA cells (base64) and columns (onboard.runtime.foxglove)
+        self.last_map_cells: tuple[str, int] | None = None
         self.finished: dict[str, Any] | None = None
         self._started = False
 
@@ -567,6 +571,7 @@ class SlamWorker:
                 self.update_ms.append(msg[1].update_ms)
             elif msg[0] == "map":
                 self.last_map = (msg[1], msg[2], msg[3], msg[4])
+                self.last_map_cells = msg[5]
             elif msg[0] == "done":
                 self.finished = msg[1]
 

@@ -43,7 +43,8 @@ control is lost it says "safe". Deactivate makes the vehicle safe (lands it) whe
 not end landed; finalize writes the summary and closes the link.
 
 Every MAVLink message received goes to a tlog (pymavlink's format, opened by standard tools);
-each command's result goes to the MCAP telemetry log and the health file.
+each command's result goes to the MCAP telemetry log and the health file, and the vehicle's pose
+(NED) to ``/quad/pose`` and ``/tf`` in Foxglove's schemas at ``output.foxglove_pose_hz``.
 """
 
 from __future__ import annotations
@@ -70,10 +71,12 @@ from drivers.mavlink.errors import (
 from drivers.mavlink.px4 import Px4Mode
 from onboard.control.quad_commands import Pose, QuadCommand, QuadCommandConfig, parse_command, plan_command
 from onboard.runtime import daemon as runtime_daemon
+from onboard.runtime import foxglove
 from onboard.runtime.config import bounded
 from onboard.runtime.daemon import module_cli
 from onboard.runtime.lifecycle import LifecycleDaemon, LifecycleError, Phase
 from onboard.runtime.loop import LoopTick
+from onboard.runtime.metrics import MetricsConfig, MetricsSample
 from onboard.runtime.realtime import RealtimeConfig
 from onboard.runtime.telemetry import TelemetryWriter
 
@@ -145,6 +148,7 @@ class QuadConfig:
     commands: QuadCommandConfig = field(default_factory=QuadCommandConfig)
     output: QuadOutputConfig = field(default_factory=QuadOutputConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
 
 
 @dataclass
@@ -458,6 +462,7 @@ class QuadDaemon(LifecycleDaemon[QuadConfig]):
         self.exit_code = EXIT_OK
         self.control_lost: str | None = None
         self._phases: Iterator[str] | None = None
+        self._foxglove_pose: foxglove.PosePublisher | None = None
 
     # ------------------------------------------------------------------------------ lifecycle
     def on_configure(self) -> None:
@@ -475,8 +480,12 @@ class QuadDaemon(LifecycleDaemon[QuadConfig]):
                 raise LifecycleError(f"link configuration: {exc}", EXIT_OUTPUTS) from exc
             self.client = MavlinkClient(link)
         self.mission = QuadMission(cfg, self.client, self.telemetry, on_phase=self._on_phase,
-                                   alive=self.watchdog_alive)
-        self.client.on_wait = self.watchdog_alive
+                                   alive=self._alive)
+        self.client.on_wait = self.watchdog_alive  # called under the client's lock: no telemetry there
+        if self.telemetry is not None and cfg.output.foxglove_topics:
+            self._foxglove_pose = foxglove.PosePublisher(
+                self.telemetry, "/quad/pose", cfg.output.foxglove_pose_hz, frame_id=foxglove.FRAME_NED,
+                static=[(foxglove.FRAME_WORLD, foxglove.FRAME_NED, (0.0, 0.0, 0.0), foxglove.NED_IN_WORLD)])
         self.client.open()
 
     def on_activate(self) -> None:
@@ -497,6 +506,7 @@ class QuadDaemon(LifecycleDaemon[QuadConfig]):
             self.log.error("control lost in flight; landing once the link allows",
                            extra={"error": str(exc), "phase": mission.phase})
             self.control_lost = str(exc)
+            self.count_error("control_lost")
             self.set_safe(f"control lost: {exc}")
             code = mission.land_after_loss(str(exc))
             if code != EXIT_CONTROL_LOST:
@@ -535,6 +545,20 @@ class QuadDaemon(LifecycleDaemon[QuadConfig]):
             return {}
         return {"phase": mission.phase, "link": "up" if client.link_alive() else "lost",
                 "commands_done": len(mission.results), "control_lost": self.control_lost}
+
+    def metrics_sample(self, sample: MetricsSample) -> None:
+        """At a scrape: the MAVLink link, the setpoints and commands sent, the age (s) of the
+        autopilot's heartbeat, position, attitude and range finder messages."""
+        client = self.client
+        if client is None:
+            return
+        sample.link("mavlink", client.link_alive())
+        sample.commands_sent(client.stats.setpoints_sent, "setpoint")
+        sample.commands_sent(client.stats.commands_sent, "command_long")
+        for sensor, kind in (("heartbeat", "HEARTBEAT"), ("position", "LOCAL_POSITION_NED"),
+                             ("attitude", "ATTITUDE"), ("range", "DISTANCE_SENSOR")):
+            stamped = client.telemetry(kind)
+            sample.sensor_age(sensor, None if stamped is None else stamped.age())
 
     def on_error(self, exc: Exception, phase: Phase) -> int:
         where = self.mission.phase if self.mission is not None else phase
@@ -575,6 +599,19 @@ class QuadDaemon(LifecycleDaemon[QuadConfig]):
     # ------------------------------------------------------------------------------ internals
     def _on_phase(self, phase: str) -> None:
         self.publish_health(force=True)
+
+    def _alive(self) -> None:
+        """Every wait and period of the mission's own: the watchdog's ping, then the Foxglove pose when due."""
+        self.watchdog_alive()
+        publisher, client = self._foxglove_pose, self.client
+        if publisher is None or client is None or not publisher.gate.due(time.monotonic()):
+            return
+        position, attitude = client.position_velocity_ned(), client.attitude()
+        if position is None or attitude is None:
+            return
+        wall = time.time() - (time.monotonic() - position.received)
+        publisher.publish(wall, position.north_m, position.east_m, position.down_m, roll=attitude.roll_rad,
+                          pitch=attitude.pitch_rad, yaw=attitude.yaw_rad)
 
 
 def run(config: QuadConfig, client: MavlinkClient | None = None) -> int:

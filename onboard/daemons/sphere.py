@@ -55,7 +55,8 @@ call.
 
 Telemetry (MCAP): ``/sphere/state`` and ``/sphere/cmd`` every tick, ``/sphere/bus`` every second
 (frame counters), ``/sphere/event``, and at the end ``/sphere/loop`` (loop timing) and
-``/sphere/summary``, and ``/sphere/lifecycle`` (the state changes); the health file carries the
+``/sphere/summary``, and ``/sphere/lifecycle`` (the state changes); ``/sphere/pose`` and ``/tf`` in
+Foxglove's schemas at ``output.foxglove_pose_hz`` (docs/telemetry.md); the health file carries the
 state, the phase, the errors, the path progress, the CPU share and the loop statistics.
 Units: m, s, rad (degrees only where a name says ``_deg``), rev and rev/s at the motors.
 """
@@ -91,12 +92,14 @@ from onboard.control.sphere_fuzzy import (
 from onboard.control.sphere_paths import PathConfig
 from onboard.control.two_wheel import TwoWheelGeometry
 from onboard.navigation.sphere_odometry import SphereOdometry
+from onboard.runtime import foxglove
 from onboard.runtime.config import bounded
 from onboard.runtime.daemon import OutputConfig as BaseOutputConfig
 from onboard.runtime.daemon import module_cli
 from onboard.runtime.health import HealthReporter
 from onboard.runtime.lifecycle import LifecycleDaemon, LifecycleError, Phase
 from onboard.runtime.loop import LoopStats, LoopTick
+from onboard.runtime.metrics import MetricsConfig, MetricsSample
 from onboard.runtime.realtime import RealtimeConfig
 from onboard.runtime.telemetry import TelemetryWriter
 
@@ -300,6 +303,7 @@ class SphereConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     output: SphereOutputConfig = field(default_factory=SphereOutputConfig)
     realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
+    metrics: MetricsConfig = field(default_factory=MetricsConfig)
 
     def __post_init__(self) -> None:
         top = self.geometry.max_wheel_speed / _TWO_PI * self.drive.gear_ratio
@@ -398,6 +402,7 @@ class SphereDaemon(LifecycleDaemon[SphereConfig]):
         self._next_bus_stats = -math.inf
         self._cpu0 = time.process_time()
         self._wall0 = time.monotonic()
+        self._foxglove_pose: foxglove.PosePublisher | None = None
         self._summarised = False
 
     @property
@@ -464,6 +469,23 @@ class SphereDaemon(LifecycleDaemon[SphereConfig]):
             "path_progress_m": round(self._s, 3), "cross_track_m": round(self._cross, 4),
             "cpu_percent": self.cpu_percent(),
         }
+
+    def metrics_sample(self, sample: MetricsSample) -> None:
+        """At a scrape: the CAN link (every axis heard within its heartbeat timeout), the
+        Set_Input_Vel frames sent, the bus errors, the age (s) of the IMU's orientation and of each
+        axis's encoder estimates."""
+        client, imu = self._client, self._imu
+        if client is None or imu is None:
+            return
+        now = self.clock.now()
+        axes = [client.status(n, now) for n in self.config.can.nodes]
+        sample.link("can", client.is_open and not any(a.lost for a in axes))
+        counters = client.counters()
+        sample.commands_sent(counters.sent.get("Set_Input_Vel", 0), "set_input_vel")
+        sample.counter("can_bus_errors", "CAN frames that could not be sent.", counters.bus_errors)
+        sample.sensor_age("imu_orientation", imu.snapshot(now).age_s(imu_codec.ORIENTATION))
+        for axis in axes:
+            sample.sensor_age(f"encoder_{axis.node_id}", axis.encoder_age_s)
 
     def on_error(self, exc: Exception, phase: Phase) -> int:
         """Exit codes: 3 for the bus, the axes or the IMU (absent or lost) and a fault in the loop,
@@ -588,8 +610,10 @@ class SphereDaemon(LifecycleDaemon[SphereConfig]):
         try:
             keep_going = self._control(now)
         except ImuLostError as exc:
+            self.count_error("imu_lost")
             return self._fault(str(exc))
         except (CanMotorError, ValueError) as exc:
+            self.count_error("can_motor" if isinstance(exc, CanMotorError) else "implausible_state")
             return self._fault(f"{type(exc).__name__}: {exc}")
         self._bus_stats(now)
         return keep_going
@@ -774,6 +798,12 @@ class SphereDaemon(LifecycleDaemon[SphereConfig]):
             "wheel_speed": command.wheel_speeds_rev_s, "motor_speed": motors,
             "saturation_scale": command.saturation_scale,
         }, t=wall)
+        if self.config.output.foxglove_topics:
+            if self._foxglove_pose is None:
+                self._foxglove_pose = foxglove.PosePublisher(self.telemetry, "/sphere/pose",
+                                                             self.config.output.foxglove_pose_hz)
+            self._foxglove_pose.update(snap.now, wall, x, y, roll=o.roll if o else 0.0, pitch=o.pitch if o else 0.0,
+                                       yaw=yaw)
 
 
 def run(config: SphereConfig, clock: Clock | None = None) -> int:

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TypeVar
 
 from core.logging import setup_logging
 from onboard.runtime.config import ConfigError, bounded, load_config
+from onboard.runtime.telemetry import RotationPolicy
 
 ConfigT = TypeVar("ConfigT")
 
@@ -18,11 +19,27 @@ ConfigT = TypeVar("ConfigT")
 class OutputConfig:
     """A daemon's outputs (TOML table ``[output]``): the telemetry log (MCAP) and the health file
     (JSON), unset = not written, and the period of the health file and of the health log line (s).
+    The telemetry log's Foxglove topics (on by default; the pose and ``/tf`` at ``foxglove_pose_hz``)
+    and its rotation: a new file every ``rotate_mb`` MB (10⁶ bytes) or ``rotate_s`` s, the run's
+    files kept within ``budget_mb`` MB (needs ``rotate_mb``); unset = no rotation (docs/telemetry.md).
     A daemon with more outputs extends it (a dataclass deriving from this one)."""
 
     telemetry: Path | None = None
     health: Path | None = None
     health_period_s: float = bounded(1.0, gt=0.0, doc="health file and health log line period (s)")
+    foxglove_topics: bool = field(default=True, metadata={"doc": "write the Foxglove topics beside the JSON ones"})
+    foxglove_pose_hz: float = bounded(20.0, gt=0.0, le=1000.0, doc="Foxglove pose and /tf rate (Hz)")
+    rotate_mb: float | None = bounded(None, gt=0.0, doc="start a new telemetry file at this size (MB)")
+    rotate_s: float | None = bounded(None, gt=0.0, doc="start a new telemetry file at this age (s)")
+    budget_mb: float | None = bounded(None, gt=0.0, doc="disk budget of the telemetry files (MB; needs rotate_mb)")
+
+    def __post_init__(self) -> None:
+        self.rotation  # noqa: B018 (an impossible rotation is a configuration error, found at load time)
+
+    @property
+    def rotation(self) -> RotationPolicy | None:
+        """The telemetry log's rotation (None: one file)."""
+        return RotationPolicy.from_config(self.rotate_mb, self.rotate_s, self.budget_mb)
 
 
 def daemon_main(config_path: str | Path, config_type: type[ConfigT], run: Callable[[ConfigT], int],

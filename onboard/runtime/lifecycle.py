@@ -40,6 +40,14 @@ returned and at most every half period, so a step that stalls stops the pings an
 kills the daemon, even though its process and threads are alive. A step that runs its own long
 timed loop (a mission phase) calls :meth:`LifecycleDaemon.watchdog_alive` in it. Without
 ``$NOTIFY_SOCKET`` none of this costs anything.
+
+With ``[metrics] port`` (:class:`~onboard.runtime.metrics.MetricsConfig`) the scaffold serves the
+daemon's Prometheus metrics (:mod:`onboard.runtime.metrics`) on 127.0.0.1 from before
+``on_configure`` to after ``on_finalize``: the lifecycle state, errors by kind (``<phase>_failed``
+for a hook's exception, and what the daemon counts with :meth:`LifecycleDaemon.count_error`), the
+loop histograms (each tick observed after ``step``), and what :meth:`LifecycleDaemon.metrics_sample`
+reports at each scrape. A port that cannot be bound is logged and written to the health file
+(``metrics``), and the daemon runs on without metrics.
 """
 
 from __future__ import annotations
@@ -59,6 +67,7 @@ from core.logging import get_logger
 from onboard.runtime.daemon import OutputConfig, daemon_main
 from onboard.runtime.health import HealthReporter, HealthState
 from onboard.runtime.loop import FixedRateLoop, LoopTick
+from onboard.runtime.metrics import DaemonMetrics, MetricsConfig, MetricsSample
 from onboard.runtime.realtime import RealtimeConfig, RealtimeStatus, apply_realtime
 from onboard.runtime.sdnotify import Notifier, Watchdog
 from onboard.runtime.telemetry import TelemetryWriter
@@ -106,6 +115,8 @@ class LifecycleDaemon(Generic[ConfigT]):
         self.state: HealthState = "configuring"
         self.notifier: Notifier = Notifier(env={})  # the service manager's, set by run() from the environment
         self.watchdog: Watchdog | None = None
+        #: The daemon's metrics while served (None: ``[metrics] port = 0``, or not running under run()).
+        self.metrics: DaemonMetrics | None = None
         self._notified_status: str | None = None
         self._ready_sent = False
 
@@ -155,7 +166,22 @@ class LifecycleDaemon(Generic[ConfigT]):
         rt = getattr(self.config, "realtime", None)
         return rt if isinstance(rt, RealtimeConfig) else None
 
+    def metrics_config(self) -> MetricsConfig | None:
+        """The configuration's ``metrics`` table; None: no metrics."""
+        cfg = getattr(self.config, "metrics", None)
+        return cfg if isinstance(cfg, MetricsConfig) else None
+
+    def metrics_sample(self, sample: MetricsSample) -> None:
+        """Report the daemon's own values at a scrape (on the metrics server's thread): its links,
+        commands sent, sensor ages. Read what the daemon already keeps; never block."""
+
     # ------------------------------------------------------------------------------ for the hooks
+    def count_error(self, kind: str) -> None:
+        """Count one error of ``kind`` in ``jetbridge_errors_total`` (nothing without metrics)."""
+        metrics = self.metrics
+        if metrics is not None:
+            metrics.error(kind)
+
     def request_stop(self) -> None:
         """Stop after the current step (thread- and signal-safe)."""
         self.stop_requested = True
@@ -204,6 +230,7 @@ class LifecycleDaemon(Generic[ConfigT]):
             out = self.output_config()
             self.health = HealthReporter(out.health if out else None,
                                          period=out.health_period_s if out else 1.0, clock=self.clock)
+            self._start_metrics()
             try:
                 self._transition("configuring")
                 self.telemetry = self._open_outputs(out)
@@ -229,6 +256,7 @@ class LifecycleDaemon(Generic[ConfigT]):
             code, final = self._guarded(self.on_finalize, "finalize", code, final)
         finally:
             self._finish(final)  # type: ignore[arg-type]
+            self._stop_metrics()
             self._close_notifier()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
@@ -257,11 +285,13 @@ class LifecycleDaemon(Generic[ConfigT]):
         for path in (out.telemetry, out.health):
             if path is not None:
                 path.parent.mkdir(parents=True, exist_ok=True)
-        return TelemetryWriter(out.telemetry) if out.telemetry is not None else None
+        return TelemetryWriter(out.telemetry, rotation=out.rotation) if out.telemetry is not None else None
 
     def _set_state(self, state: HealthState, **fields: Any) -> None:
         changed = state != self.state
         self.state = state
+        if self.metrics is not None:
+            self.metrics.set_state(state)
         self.health.update(state=state, **fields)
         self._notify_state(state, fields)
         if changed and self.telemetry is not None:
@@ -295,9 +325,12 @@ class LifecycleDaemon(Generic[ConfigT]):
             keep_going = self.step(tick)
             self.watchdog_alive()
             self.publish_health()
+            if loop_metrics is not None:
+                loop_metrics.observe(tick)
             return keep_going
 
         self.loop = FixedRateLoop(rate, self.clock, body, name=f"{self.name}-loop")
+        loop_metrics = self.metrics.track_loop(self.loop) if self.metrics is not None else None
         if self.stop_requested:
             return
         try:
@@ -309,6 +342,7 @@ class LifecycleDaemon(Generic[ConfigT]):
                 self.telemetry.log(f"/{self.name}/loop", summary)
 
     def _fail(self, exc: Exception, phase: Phase) -> int:
+        self.count_error(f"{phase}_failed")
         code = self.on_error(exc, phase)
         if self.last_error is None:
             self.last_error = f"{type(exc).__name__}: {exc}"
@@ -339,6 +373,30 @@ class LifecycleDaemon(Generic[ConfigT]):
             if self.telemetry is not None:
                 self.telemetry.close()
                 self.telemetry = None
+
+    def _start_metrics(self) -> None:
+        """Serve the metrics when ``[metrics] port`` is set; a port that cannot be bound is logged
+        and named in the health file, and the daemon runs on without metrics."""
+        cfg = self.metrics_config()
+        if cfg is None or not cfg.enabled:
+            return
+        metrics = DaemonMetrics(self.name, sample=self.metrics_sample)
+        metrics.set_state(self.state)
+        try:
+            metrics.start(cfg.port, cfg.host)
+        except OSError as exc:
+            reason = f"cannot serve the metrics on {cfg.host}:{cfg.port}: {exc.strerror or exc}"
+            self.log.error(reason, extra={"port": cfg.port, "error": str(exc)})
+            self.health.update(metrics=f"off: {reason}")
+            return
+        self.metrics = metrics
+        self.health.update(metrics=metrics.url)
+        self.log.info(f"metrics on {metrics.url}", extra={"port": metrics.port})
+
+    def _stop_metrics(self) -> None:
+        metrics, self.metrics = self.metrics, None
+        if metrics is not None:
+            metrics.stop()
 
     # ------------------------------------------------------------------------------ the service manager
     def _open_notifier(self) -> None:
