@@ -154,7 +154,8 @@ def test_uninstall_removes_exactly_what_install_wrote(tmp_path: Path, jetbridge_
     (tmp_path / "etc").mkdir()
     (tmp_path / "etc/hostname").write_text("robot\n")  # something that was there before
     for robot in ROBOTS:
-        assert _cli("install", "--robot", robot, "--root", str(tmp_path), "--jetbridge", jetbridge_exe) == 0
+        assert _cli("install", "--robot", robot, "--root", str(tmp_path), "--jetbridge", jetbridge_exe,
+                    "--no-select") == 0
     assert _cli("uninstall", "--robot", "sphere", "--root", str(tmp_path)) == 0
     assert not (tmp_path / "etc/systemd/network").exists()
     assert (tmp_path / "etc/sysusers.d/jetbridge-jetbridge.conf").exists()  # still the other robots'

@@ -18,12 +18,17 @@ writes, under ``--root`` (default ``/``; a staging tree for an image or a test):
   quadrotor;
 * ``etc/systemd/network/80-jetbridge-can0.network``: SocketCAN ``can0`` at 1 Mbit/s (sphere);
 * ``etc/sysusers.d/jetbridge-<user>.conf``: the user (``systemd-sysusers`` creates it);
+* ``var/lib/jetbridge/runtime/<robot>.json`` (a daemon that runs a model: lanes): the runtime chosen
+  on this machine by ``jetbridge bench --select --quick`` for the model its configuration names,
+  which is written into that configuration (model, engine, threads, providers, and ``[metrics]
+  runtime_choice``); ``--no-select`` keeps the example's settings;
 * ``var/lib/jetbridge/deploy-manifest.json``: every file and folder it wrote, with its SHA-256.
 
-``--dry-run`` prints every file and writes nothing. ``jetbridge deploy uninstall [--robot R]``
-removes what install wrote for R (every robot when none is named), and the folders it made once
-they are empty; a file edited since install is kept and named. Install refuses a file it did not
-write, and one edited since it wrote it (unless ``--force``). Exit status 0, or 2 with the reason.
+``--dry-run`` prints every file and writes nothing (and says what selection it would run).
+``jetbridge deploy uninstall [--robot R]`` removes what install wrote for R (every robot when none
+is named), and the folders it made once they are empty; a file edited since install is kept and
+named. Install refuses a file it did not write, and one edited since it wrote it (unless
+``--force``). Exit status 0, or 2 with the reason.
 docs/deploy.md describes each file and the steps on the robot.
 """
 
@@ -39,6 +44,7 @@ import os
 import re
 import shutil
 import sys
+import time
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -154,6 +160,8 @@ def _toml_value(v: Any) -> str:
         return "true" if v else "false"
     if isinstance(v, int | float):
         return repr(v)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     return json.dumps(str(v), ensure_ascii=False)
 
 
@@ -437,20 +445,101 @@ def _check_root(root: Path) -> None:
         raise DeployError(f"cannot install under {root}: not writable (run as root, or give another --root)")
 
 
+RUNTIME_DIR = PurePosixPath("var/lib/jetbridge/runtime")
+
+
+def runtime_choice_file(robot: str) -> PurePosixPath | None:
+    """Where install writes the runtime choice of ``robot`` (relative to the root); None when its
+    daemon runs no model."""
+    from onboard.commands.bench import MODEL_TABLES
+
+    return RUNTIME_DIR / f"{robot}.json" if robot in MODEL_TABLES else None
+
+
+def _selection_plan(p: Plan) -> tuple[str, Any]:
+    """The ``jetbridge bench --select`` command install runs for ``p`` and its quick settings."""
+    from onboard.commands.bench import SelectCommandError, configured_model
+    from onboard.runtime import select_runtime as sr
+
+    try:
+        model = configured_model(p.files[f"etc/jetbridge/{p.robot}.toml"], p.robot,
+                                 f"{CONFIG_DIR}/{p.robot}.toml", Path(str(CONFIG_DIR)))
+    except SelectCommandError as exc:
+        raise DeployError(str(exc)) from exc
+    return f"jetbridge bench --select --quick --models {model}", sr.quick(sr.SelectSettings(models=(model,)))
+
+
+def _describe_selection(p: Plan, choice: PurePosixPath) -> str:
+    """What install would measure for ``p`` (a dry run's account; nothing is run)."""
+    import onnxruntime as ort
+
+    from onboard.runtime import select_runtime as sr
+    from onboard.runtime.models import Manifest, ModelError
+
+    command, settings = _selection_plan(p)
+    try:
+        groups = sr.model_groups(Manifest.load(), settings.models)
+    except ModelError as exc:
+        raise DeployError(str(exc)) from exc
+    available = ort.get_available_providers()
+    specs = [s for _, members in groups for s, why in sr.candidate_specs(members, settings, available) if why is None]
+    per = settings.warmup + settings.iterations + settings.agreement_frames
+    return (f"# would run `{command}`: {len(specs)} candidates here ({', '.join(s.label() for s in specs)}), "
+            f"{per} inferences each; then write the fastest that agrees into etc/jetbridge/{p.robot}.toml "
+            f"([{p.robot}] model, engine, threads, providers; [metrics] runtime_choice) and its figures into "
+            f"{choice}. Not run in a dry run; --no-select skips it.")
+
+
+def _with_runtime_choice(p: Plan, choice: PurePosixPath, stream: Any) -> Plan:
+    """``p`` with the runtime chosen on this machine written into its configuration, and the choice
+    file added; ``p`` itself (and a warning) when the selection fails."""
+    from onboard.commands import bench
+    from onboard.runtime import select_runtime as sr
+    from onboard.runtime.models import Manifest, ModelError
+
+    rel = f"etc/jetbridge/{p.robot}.toml"
+    dest = f"{CONFIG_DIR}/{p.robot}.toml"
+    command, settings = _selection_plan(p)
+    started = time.monotonic()
+    try:
+        manifest = Manifest.load()
+        selections = sr.run_selection(settings, manifest,
+                                      progress=lambda msg: print(msg, file=sys.stderr, flush=True))
+        document = sr.choice_document(selections, settings, command)
+        text, cfg = bench.apply_choice(p.files[rel], p.robot, selections, manifest, f"/{choice}", dest,
+                                       Path(str(CONFIG_DIR)))
+    except (sr.SelectionError, ModelError, bench.SelectCommandError) as exc:
+        print(f"jetbridge deploy: warning: the runtime selection failed, {dest} keeps the example's model "
+              f"settings: {exc}", file=sys.stderr)
+        return p
+    print(sr.format_table(selections), file=stream)
+    print(f"runtime: {document['summary']} (`{command}`, {time.monotonic() - started:.1f} s)", file=stream)
+    return Plan(p.robot, {**p.files, rel: text, str(choice): bench.choice_json(document)}, cfg)
+
+
 def install(robot: str, root: Path, *, user: str = DEFAULT_USER, jetbridge: str | None = None,
-            dry_run: bool = False, force: bool = False, out: Any = None) -> list[str]:
-    """Write ``robot``'s files under ``root`` (or print them with ``dry_run``); the paths written."""
+            dry_run: bool = False, force: bool = False, out: Any = None, select_runtime: bool = False) -> list[str]:
+    """Write ``robot``'s files under ``root`` (or print them with ``dry_run``); the paths written.
+
+    ``select_runtime``: for a daemon that runs a model, first measure its runtimes here and write
+    the fastest that agrees into its configuration, with the choice file (a dry run only says so).
+    """
     stream = out if out is not None else sys.stdout
     p = plan(robot, user=user, jetbridge=jetbridge)
+    choice = runtime_choice_file(robot) if select_runtime else None
     if dry_run:
         for rel, text in p.files.items():
             print(f"# ===== {root / rel}", file=stream)
             print(text, file=stream)
+        if choice is not None:
+            print(f"# ===== {root / choice} (the runtime choice)", file=stream)
+            print(_describe_selection(p, choice), file=stream)
         print(f"# ===== {root / MANIFEST} (the list of these files, for uninstall)", file=stream)
         return []
     _check_root(root)
     manifest = _read_manifest(root)
-    for rel, text in p.files.items():
+    targets = {**p.files, **({str(choice): ""} if choice is not None else {})}
+    for rel, text in targets.items():
         target = root / rel
         entry = manifest["files"].get(rel)
         if target.is_symlink() or (target.exists() and not target.is_file()):
@@ -462,6 +551,8 @@ def install(robot: str, root: Path, *, user: str = DEFAULT_USER, jetbridge: str 
             raise DeployError(f"{target} exists and was not written by jetbridge deploy; move it away first")
         if current != entry["sha256"] and current != _sha(text.encode()) and not force:
             raise DeployError(f"{target} was edited since jetbridge deploy wrote it; keep a copy and use --force")
+    if choice is not None:
+        p = _with_runtime_choice(p, choice, stream)
     written: list[str] = []
     made_dirs: list[str] = []
     try:
@@ -574,7 +665,7 @@ def _run(args: argparse.Namespace) -> int:
                     print(f"jetbridge deploy: warning: {exe} is under a home folder, which ProtectHome=yes hides "
                           "from the service; install jetbridge elsewhere (e.g. /opt/jetbridge)", file=sys.stderr)
             written = install(args.robot, root, user=args.user, jetbridge=args.jetbridge, dry_run=args.dry_run,
-                              force=args.force)
+                              force=args.force, select_runtime=not args.no_select)
             if not args.dry_run:
                 for rel in written:
                     print(f"wrote {root / rel}")
@@ -608,6 +699,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     inst.add_argument("--jetbridge", metavar="PATH",
                       help="the jetbridge command the unit runs (default: the one of this install)")
     inst.add_argument("--force", action="store_true", help="overwrite files it wrote even when edited since")
+    inst.add_argument("--no-select", action="store_true",
+                      help="lanes: do not measure the model's runtimes here (`jetbridge bench --select --quick`, "
+                      "a few seconds to a minute); keep the example's engine, threads and providers")
     un = actions.add_parser("uninstall", help="remove what install wrote",
                             description="Remove the files install wrote (for one robot, or all) and the folders "
                             "it made once empty; files edited since install are kept and named.")

@@ -9,6 +9,11 @@ metrics. ``load_model`` refuses a file whose hash or graph signature does not ma
 Execution providers are chosen by configuration (``SessionConfig.providers``, in order of
 preference). A provider this onnxruntime build lacks (CUDA or TensorRT off a Jetson) is
 skipped with a logged warning; the CPU provider is always last.
+
+Two inference engines run a model (``SessionConfig.engine``): "onnxruntime" (the default) and
+"opencv", OpenCV's DNN module on the CPU (``OpenCVSession``, the same calls as an onnxruntime
+session). ``jetbridge bench --select`` measures which is faster on a machine
+(``onboard.runtime.select_runtime``).
 """
 
 from __future__ import annotations
@@ -36,6 +41,10 @@ PROVIDER_ALIASES = {
     "tensorrt": "TensorrtExecutionProvider",
 }
 _GRAPH_OPTIMISATION = ("disable", "basic", "extended", "all")
+#: Inference engines of ``SessionConfig.engine``.
+ENGINES = ("onnxruntime", "opencv")
+#: What ``OpenCVSession.get_providers`` names: OpenCV's own CPU backend.
+OPENCV_PROVIDER = "OpenCVDNN-CPU"
 #: onnxruntime's type strings → numpy dtype names used in the manifest.
 _ORT_TYPES = {
     "tensor(float)": "float32", "tensor(float16)": "float16", "tensor(double)": "float64",
@@ -188,20 +197,26 @@ def signature_problems(entry: ModelEntry, session: Any) -> list[str]:
 
 @dataclass(frozen=True)
 class SessionConfig:
-    """ONNX Runtime session settings.
+    """Inference session settings.
 
     providers: preferred execution providers, best first ("tensorrt", "cuda", "cpu" or full
         onnxruntime names); unavailable ones are skipped with a warning, CPU is always added last.
-    intra_op_threads: threads inside one operator (0 = onnxruntime's default: one per core).
-    graph_optimization: "disable", "basic", "extended" or "all".
+        The "opencv" engine runs on the CPU whatever they say.
+    intra_op_threads: threads inside one operator (0 = the engine's default: one per core).
+        For "opencv" this is OpenCV's thread count, one setting for the whole process.
+    graph_optimization: "disable", "basic", "extended" or "all" (onnxruntime only).
+    engine: "onnxruntime" or "opencv" (OpenCV's DNN module).
     """
 
     providers: tuple[str, ...] = ("cpu",)
     intra_op_threads: int = 2
     inter_op_threads: int = 1
     graph_optimization: str = "all"
+    engine: str = "onnxruntime"
 
     def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
         if self.intra_op_threads < 0 or self.inter_op_threads < 0:
             raise ValueError("thread counts must be >= 0")
         if self.graph_optimization not in _GRAPH_OPTIMISATION:
@@ -229,8 +244,49 @@ class SessionConfig:
         return chosen
 
 
+class OpenCVSession:
+    """OpenCV's DNN engine (``cv2.dnn.readNetFromONNX``) behind the calls onboard code makes of an
+    onnxruntime session: ``run(output_names, feeds)`` → list of arrays, and ``get_providers()``.
+
+    It runs on OpenCV's own CPU backend. ``threads`` > 0 sets OpenCV's thread count
+    (``cv2.setNumThreads``), which is one setting for the whole process (resizes included);
+    0 leaves it as it is. Raises ``ModelError`` when OpenCV cannot parse the graph.
+    """
+
+    def __init__(self, path: Path, threads: int = 0) -> None:
+        import cv2
+
+        try:
+            self.net = cv2.dnn.readNetFromONNX(str(path))
+        except cv2.error as exc:
+            raise ModelError(f"OpenCV DNN cannot read {Path(path).name}: {_cv_message(exc)}") from exc
+        if threads > 0:
+            cv2.setNumThreads(threads)
+        self.threads = threads
+        self.output_names = tuple(self.net.getUnconnectedOutLayersNames())
+
+    def get_providers(self) -> list[str]:
+        return [OPENCV_PROVIDER]
+
+    def run(self, output_names: list[str] | None, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """The named outputs (all, in the graph's order, when None) for ``feeds`` (name → array)."""
+        for name, array in feeds.items():
+            self.net.setInput(array, name)
+        names = list(output_names) if output_names else list(self.output_names)
+        return list(self.net.forward(names))
+
+
+def _cv_message(exc: Exception) -> str:
+    """The meaningful line of an OpenCV error (its text ends with the failed check)."""
+    lines = [ln.strip() for ln in str(exc).strip().splitlines() if ln.strip()]
+    return lines[-1] if lines else type(exc).__name__
+
+
 def make_session(path: Path, config: SessionConfig = SessionConfig()) -> Any:
-    """An ``onnxruntime.InferenceSession`` for ``path`` under ``config`` (no manifest checks)."""
+    """A session for ``path`` under ``config`` (no manifest checks): an ``onnxruntime.InferenceSession``,
+    or an ``OpenCVSession`` for the "opencv" engine."""
+    if config.engine == "opencv":
+        return OpenCVSession(path, config.intra_op_threads)
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -266,7 +322,7 @@ class LoadedModel:
                     isinstance(d, int) and d != a for d, a in zip(spec.shape, array.shape, strict=True)):
                 raise ModelError(f"{self.entry.name}: input '{name}' must be {spec.describe()}, got shape "
                                  f"{array.shape}")
-        values = self.session.run(None, feeds)
+        values = self.session.run([t.name for t in self.entry.outputs], feeds)
         return {t.name: v for t, v in zip(self.entry.outputs, values, strict=True)}
 
 
@@ -288,17 +344,47 @@ def load_model(name_or_entry: str | ModelEntry, config: SessionConfig = SessionC
     else:
         entry = (manifest or Manifest.load()).entry(name_or_entry)
     verify_file(entry)
-    try:
-        session = make_session(entry.path, config)
-    except Exception as exc:  # onnxruntime raises its own exception types for unreadable graphs
-        raise ModelError(f"model '{entry.name}': onnxruntime cannot load {entry.path.name}: {exc}") from exc
-    problems = signature_problems(entry, session)
-    if problems:
-        raise ModelError(f"model '{entry.name}': " + "; ".join(problems))
+    if config.engine == "opencv":
+        session: Any = _opencv_session(entry, config)
+    else:
+        try:
+            session = make_session(entry.path, config)
+        except Exception as exc:  # onnxruntime raises its own exception types for unreadable graphs
+            raise ModelError(f"model '{entry.name}': onnxruntime cannot load {entry.path.name}: {exc}") from exc
+        problems = signature_problems(entry, session)
+        if problems:
+            raise ModelError(f"model '{entry.name}': " + "; ".join(problems))
     providers = tuple(session.get_providers())
-    log.info("loaded model %s", entry.name, extra={"model": entry.name, "providers": list(providers),
+    log.info("loaded model %s", entry.name, extra={"model": entry.name, "engine": config.engine,
+                                                     "providers": list(providers),
                                                      "intra_op_threads": config.intra_op_threads})
     return LoadedModel(entry, session, providers)
+
+
+def _opencv_session(entry: ModelEntry, config: SessionConfig) -> OpenCVSession:
+    """An OpenCV DNN session of ``entry``, checked by one run on zeros of the manifest's input shapes:
+    OpenCV cannot list a graph's tensors, so the outputs' shapes and dtypes are compared instead
+    (ModelError when OpenCV cannot read or run the graph, or its outputs differ)."""
+    try:
+        session = OpenCVSession(entry.path, config.intra_op_threads)
+    except ModelError as exc:
+        raise ModelError(f"model '{entry.name}': {exc}") from exc
+    feeds = {t.name: np.zeros(tuple(d if isinstance(d, int) and d >= 0 else 1 for d in t.shape), np.dtype(t.dtype))
+             for t in entry.inputs}
+    import cv2
+
+    try:
+        values = session.run([t.name for t in entry.outputs], feeds)
+    except cv2.error as exc:
+        raise ModelError(f"model '{entry.name}': OpenCV DNN cannot run {entry.path.name}: {_cv_message(exc)}") \
+            from exc
+    for spec, value in zip(entry.outputs, values, strict=True):
+        shape_ok = len(spec.shape) == value.ndim and all(
+            not isinstance(d, int) or d == a for d, a in zip(spec.shape, value.shape, strict=True))
+        if not shape_ok or value.dtype != np.dtype(spec.dtype):
+            raise ModelError(f"model '{entry.name}': OpenCV DNN gives output '{spec.name}' "
+                             f"{'×'.join(map(str, value.shape))} {value.dtype}, manifest says {spec.describe()}")
+    return session
 
 
 def verify_all(manifest: Manifest) -> dict[str, str | None]:

@@ -40,16 +40,19 @@ class LanesConfig:
     method: "ransac" or "segnet". camera: a profile of ``topview.CAMERA_PROFILES`` (homography and
     metres per pixel). calibration: "auto" (the camera's shipped calibration where there is one,
     ``cameras/<camera>.json``), "none" (frames used as they are) or a calibration file.
-    model: the manifest model of the segnet method, run with ``threads`` onnxruntime threads on
-    ``providers`` (best first).
+    model: the manifest model of the segnet method (a precision variant, e.g. an int8 one, is its
+    own name), run by ``engine`` ("onnxruntime" or "opencv") with ``threads`` threads on
+    ``providers`` (best first; onnxruntime only). ``jetbridge bench --select`` writes the fastest
+    of these that agrees with the fp32 model on this machine.
     """
 
     method: Method = "ransac"
     camera: str = "udacity"
     calibration: CalibrationChoice = "auto"
     model: str = "segnet_lanes"
-    threads: int = bounded(2, ge=0, le=64, doc="onnxruntime threads inside one operator (0 = one per core)")
+    threads: int = bounded(2, ge=0, le=64, doc="inference threads inside one operator (0 = one per core)")
     providers: tuple[str, ...] = ("cpu",)
+    engine: str = "onnxruntime"
     smoothing: SmoothingConfig = field(default_factory=SmoothingConfig)
     departure: DepartureConfig = field(default_factory=DepartureConfig)
 
@@ -60,6 +63,10 @@ class LanesConfig:
             raise ValueError(f"unknown camera {self.camera!r} (known: {', '.join(sorted(CAMERA_PROFILES))})")
         if not self.providers:
             raise ValueError("providers must name at least one execution provider")
+        from onboard.runtime.models import ENGINES
+
+        if self.engine not in ENGINES:
+            raise ValueError(f"unknown engine {self.engine!r} (choose {' or '.join(ENGINES)})")
 
 
 def resolve_calibration(config: LanesConfig) -> Any | None:
@@ -95,7 +102,8 @@ def _build_segnet(config: LanesConfig, calibration: Any | None) -> LaneDetector:
     from onboard.runtime.models import ModelError, SessionConfig, load_model
 
     try:
-        model = load_model(config.model, SessionConfig(providers=config.providers, intra_op_threads=config.threads))
+        model = load_model(config.model, SessionConfig(providers=config.providers, intra_op_threads=config.threads,
+                                                       engine=config.engine))
         return segnet_method.SegnetLaneDetector(model, segnet_method.SegnetLaneConfig(),
                                                 CAMERA_PROFILES[config.camera], calibration)
     except ModelError as exc:
