@@ -31,6 +31,7 @@ import shutil
 import signal
 import sys
 import time
+import traceback
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -458,9 +459,14 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
             from hil.cpu_load import cpu_load_figures
 
             result.figures += cpu_load_figures(out_dir)
-        result.plots = harness.plot(run)
+        try:
+            result.plots = harness.plot(run)
+        except Exception:  # a picture that cannot be drawn never changes the verdict; the log says why
+            result.logs["plot"] = traceback.format_exc()
     except (ProcessFailedError, OSError, KeyError, ValueError) as exc:
         result.error = f"{type(exc).__name__}: {exc}"
+        if not isinstance(exc, ProcessFailedError):  # a fault of the harness or its judge: where it came from
+            result.logs["harness_traceback"] = traceback.format_exc()
     finally:
         _stop_loads(run)
         for relay in run.relays:

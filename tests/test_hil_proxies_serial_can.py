@@ -7,6 +7,7 @@ is timed, and garbage never stops a relay. The slcan line handling is fuzzed wit
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 import os
 import select
@@ -462,3 +463,55 @@ def test_garbled_frames_are_invalid_for_both_parsers(text: str, position: int, l
         int(body[1:1 + width].decode(), 16)
     assert frame_of(garbled) is None
 
+
+
+# ------------------------------------------------------------------------------------- the wire taps
+def test_the_slcan_tap_stamps_each_nodes_set_input_vel_as_it_leaves_the_host(device: Device) -> None:
+    from hil.robots.sphere import SET_INPUT_VEL, TappedSlcanRelay
+
+    relay = TappedSlcanRelay(device.path, FaultPlan("none", ()), time.monotonic()).start()
+    host = open_port(relay.endpoint)
+    try:
+        lines = []
+        for _ in range(30):  # per tick: node 0's and node 1's Set_Input_Vel, then another command of node 1
+            lines += [b"t%03X8%s\r" % ((0 << 5) | SET_INPUT_VEL, b"00" * 8),
+                      b"t%03X8%s\r" % ((1 << 5) | SET_INPUT_VEL, b"11" * 8),
+                      b"t%03X1%s\r" % ((1 << 5) | 0x01, b"00")]
+        t0 = time.monotonic()
+        for i in range(0, len(lines), 3):
+            os.write(host, b"".join(lines[i:i + 3]))
+            time.sleep(0.005)
+        got = read_for(device.master, 1.0, want=sum(map(len, lines)))
+        assert got == b"".join(lines)  # a pass-through: every byte reaches the device unchanged
+        arrivals = relay.input_vel_arrivals
+        assert sorted(arrivals) == [0, 1] and len(arrivals[0]) == len(arrivals[1]) == 30
+        assert all(t0 <= t <= time.monotonic() for t in arrivals[0])
+        gaps = [b - a for a, b in itertools.pairwise(arrivals[0])]
+        assert min(gaps) > 0.004  # one stamp per write of a tick, in order
+        assert relay.scheduling.startswith(("fifo", "other"))
+    finally:
+        os.close(host)
+        relay.stop()
+
+
+def test_the_opencr_tap_stamps_each_read_instruction(device: Device) -> None:
+    from hil.robots.mwor import TappedSerialRelay
+    from sim_backends.opencr.protocol2 import build_packet
+
+    relay = TappedSerialRelay(device.path, FaultPlan("none", ()), time.monotonic()).start()
+    host = open_port(relay.endpoint)
+    try:
+        read = build_packet(200, 0x02, bytes([0x00, 0x02, 0x10, 0x00]))
+        write = build_packet(200, 0x03, bytes([0x96, 0x00, 0, 0, 0, 0]))
+        for _ in range(20):
+            os.write(host, read + write)
+            time.sleep(0.004)
+        got = read_for(device.master, 1.0, want=20 * len(read + write))
+        assert got == (read + write) * 20
+        assert len(relay.read_arrivals) == 20  # the READs only, not the WRITEs
+        os.write(host, read[:-1] + bytes([read[-1] ^ 0xFF]))  # a READ with a bad CRC is not a cycle
+        read_for(device.master, 0.2)
+        assert len(relay.read_arrivals) == 20
+    finally:
+        os.close(host)
+        relay.stop()

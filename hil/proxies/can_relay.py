@@ -130,6 +130,7 @@ class SlcanRelay(PtyRelay):
     def _process(self, direction: int, data: bytes, now: float) -> None:
         stats = self.directions[direction]
         for line in self._splitters[direction].feed(data):
+            self._tap_line(direction, line, now)
             frame_like = is_frame_line(line)
             if frame_like:
                 stats.count("frames")
@@ -138,6 +139,9 @@ class SlcanRelay(PtyRelay):
             out = self._frame_faults(direction, line, now) if frame_like else (line, 0.0)
             if out is not None:
                 self._emit(direction, out[0], now, out[1])
+
+    def _tap_line(self, direction: int, line: bytes, now: float) -> None:
+        """Every whole line as it came off one side at ``now``, before any fault (a subclass records)."""
 
     def _frame_faults(self, direction: int, line: bytes, now: float) -> tuple[bytes, float] | None:
         """The line to pass on and its delay (s), or None when the frame is gone."""

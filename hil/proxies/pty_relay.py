@@ -194,7 +194,10 @@ class PtyRelay:
 
     def __init__(self, upstream_path: str, plan: FaultPlan, t0: float | None = None,
                  log: logging.Logger | None = None, *, link: Path | None = None,
-                 clock: Callable[[], float] = time.monotonic, name: str = "relay") -> None:
+                 clock: Callable[[], float] = time.monotonic, name: str = "relay",
+                 realtime_priority: int | None = None) -> None:
+        """``realtime_priority``: run the relay's thread under SCHED_FIFO at this priority where the
+        machine allows it (a wire tap that stamps arrivals must not wait behind the load), else as it is."""
         unknown = plan.kinds - self.link_faults
         self.plan = plan.only(self.link_faults)
         if unknown and log is not None:
@@ -224,6 +227,9 @@ class PtyRelay:
         self.events: list[dict[str, Any]] = []
         self.upstream_lost = False
         self._closed = False
+        self.realtime_priority = realtime_priority
+        #: What the thread's scheduling became: "fifo N", "other (...)" when refused, None before it runs.
+        self.scheduling: str | None = None
 
     # --- public --------------------------------------------------------------------------
     @property
@@ -386,7 +392,18 @@ class PtyRelay:
                 stats.write_dropped += len(data) - written
                 stats.latencies_s.append(self._clock() - received)
 
+    def _apply_scheduling(self) -> None:
+        if self.realtime_priority is None:
+            self.scheduling = "other"
+            return
+        try:  # on Linux, pid 0 is the calling thread: only the relay's thread changes policy
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
+            self.scheduling = f"fifo {self.realtime_priority}"
+        except (OSError, AttributeError) as exc:
+            self.scheduling = f"other (SCHED_FIFO refused: {exc})"
+
     def _run(self) -> None:
+        self._apply_scheduling()
         while True:
             now = self._clock()
             with self._lock:

@@ -116,6 +116,10 @@ CORRUPTING = frozenset({"bit_errors", "drop_bytes", "insert_bytes"})
 VELOCITY_ITEMS = ("cmd_velocity_linear_x", "cmd_velocity_linear_y", "cmd_velocity_angular_z")
 #: Run past the trajectory's end (s), so the last samples are complete.
 END_MARGIN_S = 1.5
+#: SCHED_FIFO priority of the wire tap's thread (the relay in the harness): above the simulator's,
+#: below the daemon's, so it stamps each packet as it comes off the daemon's pty.
+TAP_PRIORITY = 45
+INSTRUCTION_READ = 0x02
 #: SCHED_FIFO priority of the simulator process: above every default-policy process (the perception
 #: load), below the daemon's default 50, so on a shared computer the emulated board never preempts the
 #: control loop it measures (on the robot the board has a processor of its own; here the daemon blocks
@@ -267,21 +271,30 @@ def map_scores(occupied: np.ndarray, res: float, origin: tuple[float, float], st
 
 
 class TappedSerialRelay(SerialRelay):
-    """The serial fault relay, also recording every velocity WRITE the host put on the line before
-    any damage (``sent``: raw ×100 triples), so the judge can tell a corrupted command the device
-    applied from one that was sent."""
+    """The wire between the daemon and the simulated OpenCR: the serial fault relay (a pass-through
+    when the cell has no link fault), recording what the host put on the line before any damage —
+    every velocity WRITE (``sent``: raw ×100 triples), so the judge can tell a corrupted command the
+    device applied from one that was sent, and the arrival time of every READ instruction
+    (``read_arrivals``, monotonic s), the first packet of each control cycle: the loop's timing as
+    a logic analyser on the cable would see it, untouched by the emulated board's own scheduling."""
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         from sim_backends.opencr.protocol2 import PacketParser
 
+        kwargs.setdefault("realtime_priority", TAP_PRIORITY)
         super().__init__(*args, **kwargs)
         self._tap = PacketParser()
         self.sent: set[tuple[int, int, int]] = set()
+        self.read_arrivals: list[float] = []
 
     def _process(self, direction: int, data: bytes, now: float) -> None:
         if direction == TO_DEVICE:
             for event in self._tap.feed(data, now):
-                command = velocity_write(event.instruction, event.params) if event.crc_ok else None
+                if not event.crc_ok:
+                    continue
+                if event.instruction == INSTRUCTION_READ:
+                    self.read_arrivals.append(now)
+                command = velocity_write(event.instruction, event.params)
                 if command is not None:
                     self.sent.add(command)
         super()._process(direction, data, now)
@@ -519,14 +532,15 @@ class MworHarness(RobotHarness):
         return argv
 
     def connect(self, run: CellRun, endpoints: dict[str, Any]) -> dict[str, Any]:
+        """The daemon's OpenCR port is the wire tap's (:class:`TappedSerialRelay`) in every cell: a
+        pass-through that stamps each packet, and the fault relay where the cell has link faults."""
         out = dict(endpoints)
-        if run.spec.link_plan.windows:
-            relay = TappedSerialRelay(endpoints["opencr"], run.spec.link_plan, link=run.out_dir / "opencr-relay")
-            relay.start()
-            run.relays.append(relay)
-            out["opencr"] = relay.endpoint
-            run.progress(f"[{run.spec.name}] serial fault relay on {relay.endpoint}: "
-                         f"{', '.join(sorted(run.spec.link_plan.kinds))}")
+        relay = TappedSerialRelay(endpoints["opencr"], run.spec.link_plan, link=run.out_dir / "opencr-relay")
+        relay.start()
+        run.relays.append(relay)
+        out["opencr"] = relay.endpoint
+        faults = ", ".join(sorted(run.spec.link_plan.kinds)) if run.spec.link_plan.windows else "no fault (tap only)"
+        run.progress(f"[{run.spec.name}] serial relay on {relay.endpoint}: {faults}")
         return out
 
     def config(self, run: CellRun, endpoints: Mapping[str, Any], kind: str | None = None) -> MworConfig:
@@ -597,8 +611,9 @@ class MworHarness(RobotHarness):
             stats = relay.stats
             run.extra["relay_stats"] = stats
             run.extra["relay_sent"] = set(getattr(relay, "sent", set()))
-            (run.out_dir / "relay.json").write_text(json.dumps({**stats, "events": relay.events}, indent=1,
-                                                               default=str))
+            (run.out_dir / "relay.json").write_text(json.dumps(
+                {**stats, "events": relay.events, "scheduling": getattr(relay, "scheduling", None),
+                 "read_arrivals_monotonic_s": getattr(relay, "read_arrivals", [])}, default=str))
 
     # ---- the judge
     def judge(self, run: CellRun) -> list[Figure]:
@@ -697,7 +712,15 @@ class MworHarness(RobotHarness):
         def span(t: np.ndarray) -> np.ndarray:
             return t[(t >= t0) & (t <= end)] if len(t) else t
 
-        reads = span(np.array([r.t for r in sim.get("/sim/opencr/read", [])]))
+        tap = next((r for r in run.relays if isinstance(r, TappedSerialRelay)), None)
+        if tap is not None:  # the wire's stamps (monotonic s on this host) on the record's wall axis
+            reads = span(np.asarray(tap.read_arrivals, dtype=np.float64) + (time.time() - time.monotonic()))
+            first = ("the first packet of each control cycle (its state READ) as it left the daemon's port (the "
+                     f"harness's wire tap, thread {tap.scheduling})")
+        else:
+            reads = span(np.array([r.t for r in sim.get("/sim/opencr/read", [])]))
+            first = "the first packet of each control cycle (its state READ) arriving at the device"
+        device_reads = span(np.array([r.t for r in sim.get("/sim/opencr/read", [])]))
         writes = span(vel_t)
         cycle = period_errors_ms(reads, period)
         write_err = period_errors_ms(writes, period)
@@ -708,10 +731,13 @@ class MworHarness(RobotHarness):
         summary = sim.get("/sim/summary", [])
         s = summary[-1].payload if summary else {}
         under_load = "cpu_load" in kinds
-        first = "the first packet of each control cycle (its state READ) arriving at the device"
+        device_cycle = period_errors_ms(device_reads, period)
         return [
             *command_period_figures(cycle, what=first,
                                     limit_ms=p.period_error_p99_limit_ms if under_load else None),
+            Figure("device_read_period_error_p99", _stat(device_cycle, 99), "ms",
+                   description="the same READs as the simulated device stamped them (its own scheduling "
+                   "included), 99th percentile"),
             Figure("velocity_write_period_error_p99", _stat(write_err, 99), "ms",
                    description="|interval − period| between velocity WRITEs arriving at the device (after the "
                    "READ's round trip), 99th percentile"),
@@ -976,13 +1002,20 @@ class MworHarness(RobotHarness):
         fig, ax = plt.subplots(figsize=(6.5, 5))
         ax.plot(judged.ref[:, 0], judged.ref[:, 1], "k--", lw=1.2, label="reference (rebuilt from the scenario)")
         ax.plot(judged.truth[:, 0], judged.truth[:, 1], "C0", lw=1.5, label="actual (simulator ground truth)")
+        ax.plot(judged.truth[:1, 0], judged.truth[:1, 1], "C0o", ms=5)  # where it started (visible if it never moved)
         states = run.daemon_topics().get("/mwor/state", [])
         if states:
             est = np.array([r.payload["pose"] for r in states], dtype=float).reshape(-1, 3)
             start = run.extra.get("start_pose")
             est = est if start is None else compose(start, est)
             ax.plot(est[:, 0], est[:, 1], "C1", lw=0.8, alpha=0.7, label="daemon's estimate (information)")
-        ax.set_aspect("equal")
+        # equal scales over at least 1 m each way, so a straight line and a robot held still still plot
+        xy = np.vstack([judged.ref[:, :2], judged.truth[:, :2]])
+        centre = (np.nanmin(xy, axis=0) + np.nanmax(xy, axis=0)) / 2.0
+        half = max(0.5, float(np.nanmax(np.nanmax(xy, axis=0) - np.nanmin(xy, axis=0))) / 2.0 * 1.1)
+        ax.set_xlim(centre[0] - half, centre[0] + half)
+        ax.set_ylim(centre[1] - half, centre[1] + half)
+        ax.set_aspect("equal", adjustable="box")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_title(f"{name}: path")

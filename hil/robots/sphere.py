@@ -50,19 +50,21 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 
-from drivers.canmotor.protocol import AxisError, AxisState
+from drivers.canmotor.protocol import AxisError, AxisState, cmd_id
 from faults.catalogue import fault_plan
 from faults.plans import FaultPlan
 from hil.engine import CellRun, CellSpecError, RobotHarness
 from hil.judging import command_period_figures, period_errors_ms
 from hil.process import ProcessFailedError, read_json
+from hil.proxies.can_relay import SlcanRelay, frame_of
+from hil.proxies.pty_relay import TO_DEVICE
 from hil.report import Figure
 from onboard.control.sphere_paths import ReferencePath, make_path
 from onboard.daemons.sphere import (
@@ -226,11 +228,14 @@ def scenario_start(sim: Mapping[str, list]) -> float | None:
 
 def judge_records(sim: Mapping[str, list], scenario: str, params: SphereParams, plan: FaultPlan,
                   exit_codes: Mapping[str, int | None], kill_wall: float | None = None,
-                  relay_stats: Mapping[str, Any] | None = None, stop_wall: float | None = None) -> list[Figure]:
+                  relay_stats: Mapping[str, Any] | None = None, stop_wall: float | None = None, *,
+                  wire_arrivals: Mapping[int, Sequence[float]] | None = None) -> list[Figure]:
     """Every judged figure of one cell from the simulator's record ``sim`` (topic → records with
     ``t`` and ``payload``) and the scenario's definition; see the module docstring. ``kill_wall`` and
     ``stop_wall``: when the harness killed the daemon (the watchdog scenario) and when it stopped it
-    (UNIX s; the run is judged up to then)."""
+    (UNIX s; the run is judged up to then). ``wire_arrivals``: node → when each Set_Input_Vel frame
+    left the daemon's port (the harness's wire tap, UNIX s); the loop's period error is judged on
+    them where given, else on the simulator's stamps."""
     d = definition(scenario, params)
     p = params
     t0 = scenario_start(sim)
@@ -287,7 +292,7 @@ def judge_records(sim: Mapping[str, list], scenario: str, params: SphereParams, 
                           "rebuilt from the scenario ahead of the ball"))
     figures += _tracking_figures(d, p, plan, err, xy, s_true, truth, inside, interrupted)
     figures += _bus_figures(sim, t0, end, p)
-    figures += _loop_figures(sim, t0, end, plan, p, interrupted, kill_wall)
+    figures += _loop_figures(sim, t0, end, plan, p, interrupted, kill_wall, wire_arrivals)
     figures += _axis_figures(sim, d, p, plan, kill_wall, window_start, safe)
     figures += _fault_figures(sim, p, plan, relay_stats, window_start)
     daemon_expected: int | None = None if d.kill else (3 if safe else 0)
@@ -360,6 +365,31 @@ def _bus_figures(sim: Mapping[str, list], start: float, end: float, p: SpherePar
     ]
 
 
+#: SCHED_FIFO priority of the wire tap's thread: above the simulator's (40), below the daemon's (50).
+TAP_PRIORITY = 45
+SET_INPUT_VEL = cmd_id("Set_Input_Vel")
+
+
+class TappedSlcanRelay(SlcanRelay):
+    """The CAN wire between the daemon's adapter and the simulated controllers: the slcan fault relay
+    (a pass-through when the cell has no link fault) that also records when each Set_Input_Vel frame
+    came off the daemon's port, before any fault (``input_vel_arrivals``: node → monotonic s), its
+    thread under SCHED_FIFO above the simulator so the stamps are the wire's, not the emulation's."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("realtime_priority", TAP_PRIORITY)
+        super().__init__(*args, **kwargs)
+        self.input_vel_arrivals: dict[int, list[float]] = {}
+
+    def _tap_line(self, direction: int, line: bytes, now: float) -> None:
+        if direction != TO_DEVICE:
+            return
+        frame = frame_of(line)
+        if frame is None or frame.extended or frame.remote or frame.arbitration_id & 0x1F != SET_INPUT_VEL:
+            return
+        self.input_vel_arrivals.setdefault(frame.arbitration_id >> 5, []).append(now)
+
+
 def input_vel_times(sim: Mapping[str, list], start: float, end: float) -> dict[int, list[float]]:
     """When each controller's Set_Input_Vel frames came onto the bus from the adapter (``bus_t``,
     else when the controller handled them; UNIX s) within [start, end]."""
@@ -371,18 +401,33 @@ def input_vel_times(sim: Mapping[str, list], start: float, end: float) -> dict[i
     return out
 
 
-def _loop_figures(sim: Mapping[str, list], start: float, end: float, plan: FaultPlan, p: SphereParams,
-                  interrupted: bool, kill_wall: float | None) -> list[Figure]:
-    arrivals = input_vel_times(sim, start, end)
-    errors = np.concatenate([period_errors_ms(t, STREAM_PERIOD_S) for t in arrivals.values()]) if arrivals \
+def _stream_errors_ms(arrivals: Mapping[int, Sequence[float]]) -> np.ndarray:
+    """Period errors (ms) of each node's stream, together."""
+    return np.concatenate([period_errors_ms(t, STREAM_PERIOD_S) for t in arrivals.values()]) if arrivals \
         else np.zeros(0)
+
+
+def _loop_figures(sim: Mapping[str, list], start: float, end: float, plan: FaultPlan, p: SphereParams,
+                  interrupted: bool, kill_wall: float | None,
+                  wire_arrivals: Mapping[int, Sequence[float]] | None = None) -> list[Figure]:
+    arrivals = input_vel_times(sim, start, end)
+    device_errors = _stream_errors_ms(arrivals)
+    if wire_arrivals is not None:
+        errors = _stream_errors_ms({n: [t for t in ts if start <= t <= end] for n, ts in wire_arrivals.items()})
+        what = ("the Set_Input_Vel frames as they left the daemon's slcan port (the harness's wire tap; each "
+                "node's stream)")
+    else:
+        errors = device_errors
+        what = "the Set_Input_Vel frames as they reached the controllers (simulator's record; each node's stream)"
     # judged over full runs without a link fault; a run cut short by a fault or the kill is too
     # short for a 99th percentile and ends in the daemon's own stop
     timed = not interrupted and not plan.kinds & {"frame_loss", "error_frames", "bus_off"}
     figures = [
-        *command_period_figures(errors, what="the Set_Input_Vel frames as they reached the controllers "
-                                "(simulator's record; each node's stream)",
-                                limit_ms=p.period_error_p99_limit_ms if timed else None),
+        *command_period_figures(errors, what=what, limit_ms=p.period_error_p99_limit_ms if timed else None),
+        Figure("device_input_vel_period_error_p99",
+               float(np.percentile(device_errors, 99)) if len(device_errors) else None, "ms",
+               description="the same frames as the simulated controllers stamped them (the simulator's own "
+               "scheduling included), 99th percentile"),
         Figure("commands_received", float(sum(len(t) for t in arrivals.values())), "",
                description="Set_Input_Vel frames the controllers received during the run"),
     ]
@@ -591,14 +636,13 @@ class SphereHarness(RobotHarness):
         return [*argv, "--fan"] if d.fan else argv
 
     def connect(self, run: CellRun, endpoints: dict[str, Any]) -> dict[str, Any]:
-        if not run.spec.link_plan.windows:
-            return dict(endpoints)
-        from hil.proxies.can_relay import SlcanRelay
-
-        relay = SlcanRelay(endpoints["can"]["channel"], run.spec.link_plan, link=run.out_dir / "can-relay").start()
+        """The daemon's slcan channel is the wire tap's (:class:`TappedSlcanRelay`) in every cell: a
+        pass-through that stamps each frame, and the fault relay where the cell has link faults."""
+        relay = TappedSlcanRelay(endpoints["can"]["channel"], run.spec.link_plan,
+                                 link=run.out_dir / "can-relay").start()
         run.relays.append(relay)
-        kinds = ", ".join(sorted(run.spec.link_plan.kinds))
-        run.progress(f"[{run.spec.name}] CAN fault relay on {relay.endpoint}: {kinds}")
+        kinds = ", ".join(sorted(run.spec.link_plan.kinds)) if run.spec.link_plan.windows else "no fault (tap only)"
+        run.progress(f"[{run.spec.name}] CAN relay on {relay.endpoint}: {kinds}")
         return {**endpoints, "can": {**endpoints["can"], "channel": relay.endpoint}}
 
     def config_for(self, run: CellRun, endpoints: dict[str, Any], direction_deg: float = 0.0,
@@ -691,11 +735,19 @@ class SphereHarness(RobotHarness):
 
     def judge(self, run: CellRun) -> list[Figure]:
         sim = run.sim_topics()
-        relay_stats = run.relays[0].stats if run.relays else None
+        relay = run.relays[0] if run.relays else None
+        relay_stats = relay.stats if relay is not None else None
+        wire: dict[int, list[float]] | None = None
+        if isinstance(relay, TappedSlcanRelay):  # the tap's monotonic stamps on the record's wall axis
+            offset = time.time() - time.monotonic()
+            wire = {node: [t + offset for t in times] for node, times in relay.input_vel_arrivals.items()}
         if relay_stats is not None:
-            (run.out_dir / "relay.json").write_text(json.dumps(relay_stats, indent=1, default=str))
+            (run.out_dir / "relay.json").write_text(json.dumps(
+                {**relay_stats, "scheduling": getattr(relay, "scheduling", None), "input_vel_arrivals_wall_s": wire},
+                default=str))
         figures = judge_records(sim, run.spec.scenario, run.params, run.spec.plan, run.exit_codes,
-                                run.extra.get("kill_wall"), relay_stats, run.extra.get("stop_wall"))
+                                run.extra.get("kill_wall"), relay_stats, run.extra.get("stop_wall"),
+                                wire_arrivals=wire)
         figures.append(Figure("daemon_cpu_measured", run.extra.get("daemon_cpu_percent"), "% of one core",
                               description="the daemon process's CPU over the run until it stopped or was killed "
                               "(the harness's /proc reading)"))
