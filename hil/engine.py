@@ -416,6 +416,7 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
                         expect=spec.expect, expect_failed=spec.expect_failed, control=spec.control)
     run = CellRun(out_dir, spec, harness, progress)
     t0 = time.monotonic()
+    restore_scheduling: Callable[[], None] = _nothing
     try:
         for stale in ("endpoints.json", "health.json", "faults.json"):
             (out_dir / stale).unlink(missing_ok=True)
@@ -438,6 +439,8 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
         daemon_argv = (harness.daemon_argv(run, config_path) if spec.control == "none"
                        else harness.control_argv(run, spec.control, config_path))
         run.daemon = ManagedProcess("daemon", daemon_argv, out_dir / "daemon.log")
+        if any(getattr(relay, "realtime_priority", None) is not None for relay in run.relays):
+            restore_scheduling = _harness_thread_realtime()  # after the daemon's start: it must not inherit it
         harness.wait_active(run)
         progress(f"[{spec.name}] daemon active" + ("" if spec.control == "none" else f" (control: {spec.control})"))
         harness.start_scenario(run)
@@ -447,6 +450,8 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
         if run.daemon.exited_at is not None:  # a daemon that ends its mission: its CPU over its life
             wall1 = min(wall1, run.daemon.exited_at)
         harness.stop(run)
+        restore_scheduling()
+        restore_scheduling = _nothing
         _stop_loads(run)
         result.figures = harness.judge(run)
         if not any(f.name == "daemon_cpu_measured" for f in result.figures):
@@ -468,6 +473,7 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
         if not isinstance(exc, ProcessFailedError):  # a fault of the harness or its judge: where it came from
             result.logs["harness_traceback"] = traceback.format_exc()
     finally:
+        restore_scheduling()
         _stop_loads(run)
         for relay in run.relays:
             try:
@@ -477,6 +483,40 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
         stop_all((run.sim, run.daemon), result.logs)
         result.duration_s = time.monotonic() - t0
     return result
+
+
+#: SCHED_FIFO priority of the harness's own thread while a cell runs: above the simulator (40) and
+#: the load, below the wire taps' threads (45) and the daemon (50).
+HARNESS_PRIORITY = 44
+#: The interpreter's switch interval (s) while a cell runs: a tap's thread waits at most this long
+#: for the harness's thread to hand over the GIL.
+HARNESS_SWITCH_INTERVAL_S = 2e-4
+
+
+def _nothing() -> None:
+    """Nothing to restore."""
+
+
+def _harness_thread_realtime() -> Callable[[], None]:
+    """Put the harness's thread under SCHED_FIFO :data:`HARNESS_PRIORITY` (where the machine
+    allows it) with a short switch interval, for the scenario: the wire taps' threads share its
+    interpreter, and a thread preempted by the perception load while it holds the GIL would hold
+    their stamps back by a time slice. Returns what restores both."""
+    interval = sys.getswitchinterval()
+    try:
+        before = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HARNESS_PRIORITY))
+    except (OSError, AttributeError):
+        before = None
+    sys.setswitchinterval(HARNESS_SWITCH_INTERVAL_S)
+
+    def restore() -> None:
+        sys.setswitchinterval(interval)
+        if before is not None:
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(0, before[0], before[1])
+
+    return restore
 
 
 def _stop_loads(run: CellRun) -> None:

@@ -211,3 +211,37 @@ def test_example_config_loads() -> None:
     config = load_config(path, MworConfig)
     assert config.control.rate_hz == 100.0 and config.trajectory.heading == "tangent"
     assert config.output.telemetry == path.parent / "mwor-telemetry.mcap"
+
+
+def test_a_start_write_is_tried_again_after_a_lost_answer_and_gives_up_after_three() -> None:
+    from drivers.opencr.errors import CommError, PortLostError
+    from onboard.daemons.mwor import START_ATTEMPTS, MworConfig, MworDaemon
+
+    daemon = MworDaemon(MworConfig())
+    calls: list[int] = []
+
+    def flaky() -> None:
+        calls.append(1)
+        if len(calls) == 1:
+            raise CommError(-3001, "torque (id 200)")  # COMM_RX_TIMEOUT once
+
+    daemon._start_write("torque on", flaky)
+    assert len(calls) == 2
+
+    def dead() -> None:
+        calls.append(1)
+        raise CommError(-3001, "torque (id 200)")
+
+    calls.clear()
+    with pytest.raises(CommError):
+        daemon._start_write("torque on", dead)
+    assert len(calls) == START_ATTEMPTS == 3
+
+    def unplugged() -> None:
+        calls.append(1)
+        raise PortLostError("/dev/opencr: port lost")
+
+    calls.clear()
+    with pytest.raises(PortLostError):
+        daemon._start_write("torque on", unplugged)
+    assert len(calls) == 1  # a lost port is not a lost answer: no retry

@@ -60,6 +60,7 @@ import contextlib
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -70,6 +71,7 @@ from core.clock import Clock
 from drivers.base import DriverError, LinkLostError
 from drivers.lidar import LidarScan
 from drivers.opencr import DeviceIdentity, OpenCRClient, OpenCRError, OpenCRState
+from drivers.opencr.errors import CommError
 from onboard.control.mecanum import MecanumGeometry
 from onboard.control.pi_tracking import PITrackingConfig, PITrackingController, TrackingCommand
 from onboard.control.trajectories import Reference, Trajectory, make_trajectory
@@ -94,6 +96,9 @@ from onboard.runtime.realtime import RealtimeConfig
 
 __all__ = ["ControlConfig", "LidarConfig", "MworConfig", "MworDaemon", "OpenCRLinkConfig", "OutputConfig",
            "SafetyConfig", "SlamConfig", "TrajectoryConfig", "main", "run"]
+
+#: Tries of each write of the start (zero velocity, torque on) before the board counts as unavailable.
+START_ATTEMPTS = 3
 
 TrajectoryKind = Literal["line", "circle", "figure_eight", "rounded_square", "route"]
 WhenDone = Literal["hold", "stop", "exit"]
@@ -287,9 +292,10 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
                                         "particles": cfg.slam.filter.particles})
 
     def on_activate(self) -> None:
-        """Command zero velocity, enable torque, send the first heartbeat."""
-        self.client.set_body_velocity(0.0, 0.0, 0.0)
-        self.client.set_torque(True)
+        """Command zero velocity, enable torque, send the first heartbeat (each write tried up to
+        :data:`START_ATTEMPTS` times: one status packet lost at the start is not a dead board)."""
+        self._start_write("zero velocity", lambda: self.client.set_body_velocity(0.0, 0.0, 0.0))
+        self._start_write("torque on", lambda: self.client.set_torque(True))
         self.client.send_heartbeat(self.clock.now())
         self._cpu0, self._wall0 = time.process_time(), time.monotonic()  # CPU use counts from here
         if self.telemetry is not None:
@@ -297,6 +303,17 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
             self.telemetry.log("/mwor/event", {"event": "started", **identity})
         self.log.info("tracking", extra={"trajectory": self.config.trajectory.kind,
                                          "rate_hz": self.config.control.rate_hz})
+
+    def _start_write(self, what: str, write: Callable[[], object]) -> None:
+        for attempt in range(1, START_ATTEMPTS + 1):
+            try:
+                write()
+                return
+            except CommError as exc:  # a timeout or a damaged answer; a lost port is not retried
+                if attempt == START_ATTEMPTS or isinstance(exc, LinkLostError):
+                    raise
+                self.log.warning(f"{what}: no valid answer (attempt {attempt} of {START_ATTEMPTS}), again",
+                                 extra={"error": str(exc)})
 
     def step(self, tick: LoopTick | None = None) -> bool:
         """One control cycle; returns False when the mission asks the daemon to exit."""
