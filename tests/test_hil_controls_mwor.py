@@ -38,9 +38,10 @@ def _failed(result: CellResult) -> set[str]:
     return {f.name for f in result.figures if f.judged and not f.passed}
 
 
-# every control on the tracking cell, the most deceptive one on the fault cell in the default run
+# the deceptive controls on the tracking cell and the most deceptive on the fault cell in the default run;
+# the idle daemon (it fails everything) with the slow tests
 @pytest.mark.parametrize(("control", "fault"), [
-    *((c, "none") for c in CONTROLS),
+    *((c, "none") if c != "idle" else pytest.param(c, "none", marks=pytest.mark.slow) for c in CONTROLS),
     *((c, "serial-unplug") if c == "zero-commands" else pytest.param(c, "serial-unplug", marks=pytest.mark.slow)
       for c in CONTROLS)])
 def test_every_control_fails_a_tracking_and_a_fault_cell(tmp_path: Path, control: str, fault: str) -> None:

@@ -43,7 +43,8 @@ def _assert_fails_on(cell, reasons: tuple[str, ...]) -> None:
     assert not [f for f in cell.figures if f.source == "daemon" and f.judged]
 
 
-@pytest.mark.parametrize("control", sorted(FLYING_REASONS))
+@pytest.mark.parametrize("control", [c if c != "idle" else pytest.param(c, marks=pytest.mark.slow)
+                                     for c in sorted(FLYING_REASONS)])
 def test_control_fails_a_flying_cell(tmp_path: Path, control: str) -> None:
     _assert_fails_on(_run(tmp_path, "takeoff-land", "none", control), FLYING_REASONS[control])
 

@@ -33,7 +33,9 @@ def failed(cell: CellResult) -> set[str]:
     return {f.name for f in cell.judged_figures if not f.passed}
 
 
-@pytest.mark.parametrize("control", CONTROLS)
+# wrong-path on the tracking cell in the default run (zero-commands: the test below); the others slow
+@pytest.mark.parametrize("control", [c if c == "wrong-path" else pytest.param(c, marks=pytest.mark.slow)
+                                     for c in CONTROLS])
 def test_control_fails_a_tracking_cell(tmp_path: Path, control: str) -> None:
     cell = run(tmp_path, "line-centre-motion", "none", control, {"length_m": 1.5})
     assert TRACKING_REASONS[control] <= failed(cell), cell.failures()

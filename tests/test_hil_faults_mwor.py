@@ -132,7 +132,10 @@ def test_serial_unplug_cell_stops_the_wheels_and_recovers(harness: MworHarness, 
     figures = _figures(result)
     assert result.fault == "serial-unplug"
     assert result.passed, result.failures()
-    assert 0.45 <= figures["wheels_stopped_after_last_command"].value <= spec.params.stop_limit_s
+    # the firmware's 500 ms rule stopped them: from the last heartbeat 0.5 s and at most a firmware tick
+    # (20 ms) more; the last command may follow that heartbeat by up to a heartbeat period (0.1 s)
+    assert 0.49 <= figures["wheels_stopped_after_last_heartbeat"].value <= 0.56
+    assert 0.39 <= figures["wheels_stopped_after_last_command"].value <= spec.params.stop_limit_s
     assert figures["link_recovery"].value <= spec.params.recovery_limit_s
     assert figures["wheels_driven_during_outage"].value == 0
     assert figures["link_loss_detected_after"].source == "daemon" and not figures["link_loss_detected_after"].judged

@@ -235,8 +235,9 @@ def test_udp_partition_in_offboard_flight_end_to_end(tmp_path: Path) -> None:
 
 
 @pytest.mark.hil
-@pytest.mark.parametrize(("fault_params", "phase"), [({"start_s": 1.5}, "takeoff"),
-                                                      ({"start_s": 3.0, "duration_s": 4.0}, "offboard, 4 s")])
+@pytest.mark.parametrize(("fault_params", "phase"), [
+    ({"start_s": 1.5}, "takeoff"),
+    pytest.param({"start_s": 3.0, "duration_s": 4.0}, "offboard, 4 s", marks=pytest.mark.slow)])
 def test_partition_in_every_phase_of_takeoff_land_ends_landed_exit_5(tmp_path: Path, fault_params: dict,
                                                                      phase: str) -> None:
     _spec, cell = _run(tmp_path, "takeoff-land", "udp-partition", fault_params)

@@ -34,7 +34,7 @@ def _start_sim(tmp_path: Path, record: bool = False) -> tuple[ManagedProcess, di
     return sim, wait_for_endpoints(tmp_path / "endpoints.json", sim, 60.0)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, pytest.param(signal.SIGINT, marks=pytest.mark.slow)])
 def test_sim_contract_endpoints_and_clean_exit(tmp_path: Path, sig: signal.Signals) -> None:
     sim, endpoints = _start_sim(tmp_path)
     path = endpoints["opencr"]
