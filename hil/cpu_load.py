@@ -13,10 +13,11 @@ load: :func:`start_cpu_load` starts ``processes`` perception processes (default 
 
 Each infers in a loop as fast as it goes with onnxruntime's default thread count (one per core),
 under SCHED_BATCH (window parameter ``batch``, default 1; 0 leaves SCHED_OTHER) at nice 10 (window
-parameter ``nice``, 0..19), as ``jetbridge deploy`` installs perception: a daemon without real-time
-scheduling still loses its deadlines to it, but it does not hold off the kernel's own nice-0 work
-(the tty layer's flip-buffer workers, which carry every serial byte: under a SCHED_OTHER load they
-wait up to ~4 ms, which no daemon priority can fix). It writes its status JSON every second
+parameter ``nice``, 0..19; ``jetbridge deploy`` installs perception at ``Nice=10``): a daemon
+without real-time scheduling loses its deadlines to it. So do the kernel's own ordinary threads,
+among them the tty layer's flip-buffer workers that carry every pty byte (woken beside a running
+perception thread they wait for the next scheduler tick, up to 4 ms): while a cell runs the engine
+raises them above the load (:mod:`hil.cpu_layout`). It writes its status JSON every second
 (``state`` "loading" → "running" → "stopped" or "error", frames, frames/s, frame latency
 p50/p95/max in ms, CPU time used). :func:`start_cpu_load` returns
 once every process reports "running", so the load is on before the daemon starts; the engine

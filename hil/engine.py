@@ -11,7 +11,8 @@ fills small hooks.
 
 Every cell, whatever the robot:
 - the simulator runs under SCHED_FIFO below the daemons (``hil.cpu_load.device_realtime_prefix``)
-  where the machine permits it, gets the device faults of the plan (``--fault-plan``) and a SIGUSR1
+  where the machine permits it, on a core of its own with the kernel's unbound workers kept off it
+  (``hil.cpu_layout``: one cell at a time), gets the device faults of the plan (``--fault-plan``) and a SIGUSR1
   at the scenario's start (the plan clock's t = 0, recorded by the simulator);
 - the host faults (``cpu_load``) start before the daemon and run until the cell ends;
 - a negative control (``CellSpec.control``) replaces the daemon by one that must fail the cell;
@@ -30,6 +31,7 @@ import os
 import shutil
 import signal
 import sys
+import threading
 import time
 import traceback
 import typing
@@ -40,6 +42,7 @@ from typing import Any, ClassVar
 
 from faults.catalogue import CatalogueFault, fault_plan, robot_faults
 from faults.plans import DEVICE_FAULTS, HOST_FAULTS, LINK_FAULTS, NO_FAULT, FaultPlan
+from hil.cpu_layout import DeviceCpu, claim_device_cpu
 from hil.cpu_load import device_realtime_prefix
 from hil.process import (
     ManagedProcess,
@@ -174,6 +177,8 @@ class CellRun:
     daemon_endpoints: dict[str, Any] = field(default_factory=dict)
     relays: list[Any] = field(default_factory=list)
     loads: list[ManagedProcess] = field(default_factory=list)
+    #: the simulator's CPU and the kernel workers' mask while the cell runs (hil.cpu_layout)
+    device_cpu: DeviceCpu | None = None
     #: monotonic and wall-clock time of the scenario's start (the plan's t = 0), when it started
     t_start: float | None = None
     t_start_wall: float | None = None
@@ -423,8 +428,11 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
         argv = harness.simulator_argv(run)
         if spec.device_plan.windows:
             argv += ["--fault-plan", str(spec.device_plan.save(out_dir / "fault_plan.json"))]
-        # the device the simulator stands for has its own processor: the onboard computer's load does not slow it
-        argv = device_realtime_prefix() + argv
+        # the device the simulator stands for has its own processor: the onboard computer's load does not
+        # slow it, and on a core of its own it does not hold back the kernel's pty workers either
+        run.device_cpu = claim_device_cpu(out_dir)
+        progress(f"[{spec.name}] cpu layout: {run.device_cpu.note}")
+        argv = run.device_cpu.prefix + device_realtime_prefix() + argv
         run.sim = ManagedProcess("simulator", argv, out_dir / "sim.log")
         run.endpoints = wait_for_endpoints(out_dir / "endpoints.json", run.sim, 60.0)
         progress(f"[{spec.name}] simulator up: {', '.join(f'{k} {v}' for k, v in run.endpoints.items())}")
@@ -481,6 +489,8 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
             except Exception as exc:  # a relay that fails to stop must not hide the cell's result
                 result.logs["relay"] = f"stopping the relay failed: {exc}"
         stop_all((run.sim, run.daemon), result.logs)
+        if run.device_cpu is not None:
+            run.device_cpu.release()
         result.duration_s = time.monotonic() - t0
     return result
 
@@ -498,25 +508,42 @@ def _nothing() -> None:
 
 
 def _harness_thread_realtime() -> Callable[[], None]:
-    """Put the harness's thread under SCHED_FIFO :data:`HARNESS_PRIORITY` (where the machine
-    allows it) with a short switch interval, for the scenario: the wire taps' threads share its
-    interpreter, and a thread preempted by the perception load while it holds the GIL would hold
-    their stamps back by a time slice. Returns what restores both."""
+    """Put the harness's threads under SCHED_FIFO :data:`HARNESS_PRIORITY` (where the machine allows
+    it) with a short switch interval, for the scenario: the wire taps' threads share the interpreter,
+    and any thread preempted by the perception load while it holds the GIL (an ordinary thread waits
+    for the next scheduler tick, up to 4 ms) would hold their stamps back. Threads already under a
+    real-time policy (the taps) keep theirs. Returns what restores all of it."""
     interval = sys.getswitchinterval()
-    try:
-        before = os.sched_getscheduler(0), os.sched_getparam(0)
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HARNESS_PRIORITY))
-    except (OSError, AttributeError):
-        before = None
+    before: dict[int, tuple[int, os.sched_param]] = {}
+    for tid in _own_threads():
+        try:
+            policy = os.sched_getscheduler(tid)
+            if policy in (os.SCHED_FIFO, os.SCHED_RR):
+                continue
+            param = os.sched_getparam(tid)
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(HARNESS_PRIORITY))
+        except (OSError, AttributeError):
+            continue
+        before[tid] = (policy, param)
     sys.setswitchinterval(HARNESS_SWITCH_INTERVAL_S)
 
     def restore() -> None:
         sys.setswitchinterval(interval)
-        if before is not None:
+        for tid, (policy, param) in before.items():
             with contextlib.suppress(OSError):
-                os.sched_setscheduler(0, before[0], before[1])
+                os.sched_setscheduler(tid, policy, param)
 
     return restore
+
+
+def _own_threads() -> list[int]:
+    """The thread ids of this process (the calling one first)."""
+    own = threading.get_native_id()
+    try:
+        others = [int(name) for name in os.listdir("/proc/self/task") if int(name) != own]
+    except OSError:
+        others = []
+    return [own, *others]
 
 
 def _stop_loads(run: CellRun) -> None:

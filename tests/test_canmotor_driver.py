@@ -696,3 +696,46 @@ def test_slcan_bus_reads_whole_chunks_through_the_adapter() -> None:
         finally:
             host.shutdown()
     sim_bus.shutdown()
+
+
+def test_a_ticks_frames_leave_the_slcan_adapter_in_one_write(monkeypatch: pytest.MonkeyPatch) -> None:
+    """send_velocities on slcan: both axes' Set_Input_Vel in one write (the receive thread cannot slip
+    between them); both reach their controllers; a failed write counts neither as sent."""
+    rig = Rig("slcan")
+    try:
+        client = rig.client()
+        client.bring_up()
+        client.stop_stream()  # only this test's sends
+        client.set_velocity(0, 1.5)
+        client.set_velocity(1, -2.0)
+        port = client.bus.serialPortOrig
+        writes: list[bytes] = []
+        real_write = port.write
+
+        def counting_write(data: bytes) -> int | None:
+            writes.append(bytes(data))
+            return real_write(data)
+
+        monkeypatch.setattr(port, "write", counting_write)
+        before = client.counters().sent.get("Set_Input_Vel", 0)
+        client.start_stream()
+        client.send_velocities(hold_off_s=10.0)  # the stream thread stays quiet for 10 s
+        time.sleep(0.05)
+        writes.clear()
+        assert client.send_velocities(hold_off_s=10.0) == 2
+        assert len(writes) == 1 and writes[0].count(b"\r") == 2, writes
+        assert writes[0].startswith(b"t00D8") and b"\rt02D8" in writes[0]
+        assert wait_until(lambda: _vel(rig.commands(0, "Set_Input_Vel")[-1]) == pytest.approx(1.5)
+                          and _vel(rig.commands(1, "Set_Input_Vel")[-1]) == pytest.approx(-2.0), 2.0)
+        sent = client.counters().sent["Set_Input_Vel"]
+        assert sent >= before + 2
+
+        def broken_write(data: bytes) -> int:
+            raise OSError(5, "Input/output error")
+
+        monkeypatch.setattr(port, "write", broken_write)
+        with pytest.raises(BusSendError, match=r"0x00D, 0x02D"):
+            client.send_velocities(hold_off_s=10.0)
+        assert client.counters().sent["Set_Input_Vel"] == sent
+    finally:
+        rig.close()

@@ -1044,6 +1044,25 @@ class CanMotorClient(DriverClient):
         with self._lock:
             self._sent[name] += 1
 
+    def _send_batch(self, msgs: list[can.Message], name: str) -> tuple[int, list[BusSendError]]:
+        """Send ``msgs`` (all frames ``name``), in one write where the bus can (``send_many``: the
+        slcan adapter), else one by one; the frames sent and the errors."""
+        send_many = getattr(self.bus, "send_many", None)
+        if len(msgs) < 2 or send_many is None:
+            failures = [exc for msg in msgs if (exc := self._try_send(msg)) is not None]
+            return len(msgs) - len(failures), failures
+        try:
+            with self._send_lock:
+                send_many(msgs)
+        except (can.CanError, OSError, ValueError) as exc:
+            with self._lock:
+                self._bus_errors += 1
+            ids = ", ".join(f"0x{m.arbitration_id:03X}" for m in msgs)
+            return 0, [BusSendError(f"cannot send {name} ({ids}) on {self.description}: {exc}")]
+        with self._lock:
+            self._sent[name] += len(msgs)
+        return len(msgs), []
+
     def _send_quietly(self, msg: can.Message, name: str) -> bool:
         try:
             self._send(msg, name)
@@ -1082,12 +1101,12 @@ class CanMotorClient(DriverClient):
                 batch.append(
                     protocol.to_message(node, "Set_Input_Vel", Input_Vel=axis.setpoint, Input_Torque_FF=axis.torque_ff)
                 )
-        failures = [exc for msg in batch if (exc := self._try_send(msg)) is not None]
+        sent, failures = self._send_batch(batch, "Set_Input_Vel")
         if failures and raise_errors:
             raise BusSendError("; ".join(map(str, failures)))
         for exc in failures:
             self._ratelog(logging.WARNING, "stream-send", "%s", exc)
-        return len(batch) - len(failures)
+        return sent
 
     def _try_send(self, msg: can.Message) -> BusSendError | None:
         try:

@@ -9,6 +9,11 @@ adapter's answers itself (:class:`SlcanAnswerSplitter`: an answer ends with CR, 
 BELL); python-can's frame parsing, sending and set-up are unchanged. A port without a file
 descriptor (a pyserial URL such as ``loop://``) falls back to python-can's reader.
 
+:meth:`SlcanBus.send_many` writes several frames in one write (python-can writes and drains the
+port once per frame): a control tick's Set_Input_Vel to both axes leaves in one system call (one
+USB transfer on the robot's adapter), so the receive thread, which takes the interpreter at every
+system call the sender makes, cannot hold the second frame back behind the first.
+
 The splitter takes any bytes (it is fuzzed): an answer longer than :data:`MAX_ANSWER` bytes without
 a terminator is dropped, and bytes that are not ASCII become U+FFFD, which python-can's parser
 refuses like any other malformed line.
@@ -21,10 +26,12 @@ import os
 import re
 import select
 import time
+from collections.abc import Sequence
 from typing import Any
 
-from can import CanOperationError
+from can import CanOperationError, Message
 from can.interfaces.slcan import slcanBus
+from serial import SerialException
 
 #: Longest answer kept without a terminator (bytes): the longest slcan line (an extended CAN FD
 #: frame with 64 data bytes and a timestamp: 1 + 8 + 1 + 128 + 4) with room to spare.
@@ -77,6 +84,7 @@ class SlcanBus(slcanBus):
         self._splitter = SlcanAnswerSplitter()
         self._answers: collections.deque[str] = collections.deque()
         self.reads = 0  # os.read calls (for the tests and the daemon's statistics)
+        self._collecting: list[str] | None = None  # send_many's lines while it encodes them
         super().__init__(channel, *args, **kwargs)
 
     def _fd(self) -> int | None:
@@ -109,6 +117,31 @@ class SlcanBus(slcanBus):
                     return self._answers.popleft()
             if deadline is not None and time.monotonic() >= deadline:
                 return None
+
+    def _write(self, string: str) -> None:
+        if self._collecting is not None:
+            self._collecting.append(string)
+            return
+        super()._write(string)
+
+    def send_many(self, msgs: Sequence[Message], timeout: float | None = None) -> None:
+        """Send ``msgs`` in order in one write to the port (python-can's encoding of each frame);
+        CanOperationError when the write fails (then none of them counts as sent)."""
+        lines: list[str] = []
+        self._collecting = lines
+        try:
+            for msg in msgs:
+                super().send(msg, timeout)
+        finally:
+            self._collecting = None
+        if not lines:
+            return
+        data = b"".join(line.encode() + self.LINE_TERMINATOR for line in lines)
+        try:
+            self.serialPortOrig.write(data)
+            self.serialPortOrig.flush()
+        except (OSError, SerialException, ValueError) as exc:
+            raise CanOperationError(f"Could not write to serial device: {exc}") from exc
 
     def flush(self) -> None:
         self._answers.clear()
