@@ -1,5 +1,6 @@
 """Benchmark: how late a pty hands a real-time writer's bytes to a real-time reader, with a simulator-like
-SCHED_FIFO process busy beside them and the perception-like load, in three CPU layouts.
+SCHED_FIFO process busy beside them and the perception-like load, with the kernel's pty workers as
+they are and raised above the load (``hil.cpu_layout``).
 
     python -m hil.bench_pty [--seconds 8] [--burst-ms 3] [--gap-ms 1]
 
@@ -7,12 +8,9 @@ A writer under SCHED_FIFO 50 (the daemon) writes its monotonic clock into a raw 
 reader under SCHED_FIFO 45 (the wire tap) reads the other side and prints the latency (read time −
 written time) p50/p95/p99/max in ms. Beside them run two SCHED_BATCH nice-10 processes that never
 sleep (the perception load) and one SCHED_FIFO 40 process busy ``--burst-ms`` then asleep
-``--gap-ms`` (the simulator's physics steps). Layouts (``hil.cpu_layout``):
-
-* ``shared``: nothing pinned;
-* ``device-cpu``: the busy SCHED_FIFO process on the last CPU;
-* ``device-cpu+workers``: that, and the kernel's unbound workqueue kept off that CPU (needs root;
-  skipped otherwise; the mask is restored afterwards).
+``--gap-ms`` (the simulator's physics steps). Layouts: ``ordinary-workers`` (the kernel's unbound
+workers under their own policy) and ``workers-fifo-1`` (raised for the run, as a HIL cell does;
+needs root, skipped otherwise).
 """
 
 from __future__ import annotations
@@ -28,17 +26,15 @@ import time
 import tty
 from collections.abc import Iterator
 
-from hil.cpu_layout import WORKQUEUE_CPUMASK, mask_without
+from hil.cpu_layout import KERNEL_WORKER_PRIORITY, claim_kernel_workers
 
 PERIOD_S = 0.01
 
 
-def _spin(policy: int, priority: int, nice: int, burst_s: float, gap_s: float, cpu: int | None) -> None:
+def _spin(policy: int, priority: int, nice: int, burst_s: float, gap_s: float) -> None:
     os.sched_setscheduler(0, policy, os.sched_param(priority))
     if nice:
         os.nice(nice)
-    if cpu is not None:
-        os.sched_setaffinity(0, {cpu})
     while True:
         t0 = time.monotonic()
         while time.monotonic() - t0 < burst_s:
@@ -58,16 +54,14 @@ def _fork(target: object, *args: object) -> int:
 
 
 @contextlib.contextmanager
-def _workers_off(cpu: int) -> Iterator[None]:
-    before = WORKQUEUE_CPUMASK.read_text().strip()
-    during = mask_without(before, cpu)
-    if during is None:
-        raise OSError(f"mask {before}: nothing left without CPU {cpu}")
-    WORKQUEUE_CPUMASK.write_text(during + "\n")
+def _workers_raised() -> Iterator[None]:
+    held = claim_kernel_workers()
     try:
+        if not held.raised:
+            raise OSError(held.note)
         yield
     finally:
-        WORKQUEUE_CPUMASK.write_text(before + "\n")
+        held.release()
 
 
 def _writer(slave: int, seconds: float) -> None:
@@ -80,10 +74,10 @@ def _writer(slave: int, seconds: float) -> None:
         t_next += PERIOD_S
 
 
-def measure(seconds: float, burst_s: float, gap_s: float, device_cpu: int | None) -> list[float]:
-    """Latencies (ms) of one run; ``device_cpu``: where the busy SCHED_FIFO process is pinned."""
-    children = [_fork(_spin, os.SCHED_BATCH, 0, 10, 1.0, 0.0, None) for _ in range(2)]
-    children.append(_fork(_spin, os.SCHED_FIFO, 40, 0, burst_s, gap_s, device_cpu))
+def measure(seconds: float, burst_s: float, gap_s: float) -> list[float]:
+    """Latencies (ms) of one run."""
+    children = [_fork(_spin, os.SCHED_BATCH, 0, 10, 1.0, 0.0) for _ in range(2)]
+    children.append(_fork(_spin, os.SCHED_FIFO, 40, 0, burst_s, gap_s))
     master, slave = pty.openpty()
     tty.setraw(master)
     tty.setraw(slave)
@@ -135,15 +129,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"SCHED_FIFO refused ({exc}): this benchmark needs it", file=sys.stderr)
         return 2
     burst, gap = args.burst_ms / 1e3, args.gap_ms / 1e3
-    layouts: list[tuple[str, int | None, bool]] = [("shared", None, False)]
-    if len(cpus) >= 2:
-        layouts += [("device-cpu", cpus[-1], False), ("device-cpu+workers", cpus[-1], True)]
     print(f"pty latency, writer every {PERIOD_S * 1e3:.0f} ms for {args.seconds:g} s, SCHED_FIFO process busy "
           f"{args.burst_ms:g} ms / asleep {args.gap_ms:g} ms, 2 SCHED_BATCH burners, {len(cpus)} CPUs")
-    for name, cpu, workers in layouts:
+    for name, raised in (("ordinary-workers", False), (f"workers-fifo-{KERNEL_WORKER_PRIORITY}", True)):
         try:
-            with _workers_off(cpu) if workers and cpu is not None else contextlib.nullcontext():
-                values = sorted(measure(args.seconds, burst, gap, cpu))
+            with _workers_raised() if raised else contextlib.nullcontext():
+                values = sorted(measure(args.seconds, burst, gap))
         except OSError as exc:
             print(f"  {name:20s} skipped: {exc}")
             continue

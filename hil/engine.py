@@ -11,7 +11,7 @@ fills small hooks.
 
 Every cell, whatever the robot:
 - the simulator runs under SCHED_FIFO below the daemons (``hil.cpu_load.device_realtime_prefix``)
-  where the machine permits it, on a core of its own with the kernel's unbound workers kept off it
+  where the machine permits it, with the kernel's unbound (pty) workers above the load
   (``hil.cpu_layout``: one cell at a time), gets the device faults of the plan (``--fault-plan``) and a SIGUSR1
   at the scenario's start (the plan clock's t = 0, recorded by the simulator);
 - the host faults (``cpu_load``) start before the daemon and run until the cell ends;
@@ -42,7 +42,7 @@ from typing import Any, ClassVar
 
 from faults.catalogue import CatalogueFault, fault_plan, robot_faults
 from faults.plans import DEVICE_FAULTS, HOST_FAULTS, LINK_FAULTS, NO_FAULT, FaultPlan
-from hil.cpu_layout import DeviceCpu, claim_device_cpu
+from hil.cpu_layout import KernelWorkers, claim_kernel_workers
 from hil.cpu_load import device_realtime_prefix
 from hil.process import (
     ManagedProcess,
@@ -177,8 +177,8 @@ class CellRun:
     daemon_endpoints: dict[str, Any] = field(default_factory=dict)
     relays: list[Any] = field(default_factory=list)
     loads: list[ManagedProcess] = field(default_factory=list)
-    #: the simulator's CPU and the kernel workers' mask while the cell runs (hil.cpu_layout)
-    device_cpu: DeviceCpu | None = None
+    #: the kernel's pty workers raised above the simulator while the cell runs (hil.cpu_layout)
+    kernel_workers: KernelWorkers | None = None
     #: monotonic and wall-clock time of the scenario's start (the plan's t = 0), when it started
     t_start: float | None = None
     t_start_wall: float | None = None
@@ -429,10 +429,10 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
         if spec.device_plan.windows:
             argv += ["--fault-plan", str(spec.device_plan.save(out_dir / "fault_plan.json"))]
         # the device the simulator stands for has its own processor: the onboard computer's load does not
-        # slow it, and on a core of its own it does not hold back the kernel's pty workers either
-        run.device_cpu = claim_device_cpu(out_dir)
-        progress(f"[{spec.name}] cpu layout: {run.device_cpu.note}")
-        argv = run.device_cpu.prefix + device_realtime_prefix() + argv
+        # slow it; the kernel's pty workers run above the load, so it does not hold a byte back
+        run.kernel_workers = claim_kernel_workers(out_dir)
+        progress(f"[{spec.name}] kernel workers: {run.kernel_workers.note}")
+        argv = device_realtime_prefix() + argv
         run.sim = ManagedProcess("simulator", argv, out_dir / "sim.log")
         run.endpoints = wait_for_endpoints(out_dir / "endpoints.json", run.sim, 60.0)
         progress(f"[{spec.name}] simulator up: {', '.join(f'{k} {v}' for k, v in run.endpoints.items())}")
@@ -489,8 +489,8 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
             except Exception as exc:  # a relay that fails to stop must not hide the cell's result
                 result.logs["relay"] = f"stopping the relay failed: {exc}"
         stop_all((run.sim, run.daemon), result.logs)
-        if run.device_cpu is not None:
-            run.device_cpu.release()
+        if run.kernel_workers is not None:
+            run.kernel_workers.release()
         result.duration_s = time.monotonic() - t0
     return result
 
