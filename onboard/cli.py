@@ -66,7 +66,10 @@ def _load_plugins(subparsers: argparse._SubParsersAction) -> list[str]:
         except Exception as exc:  # a broken plugin must not take down every other command
             problems.append(f"{ep.name}: failed to load ({type(exc).__name__}: {exc})")
             continue
-        register(subparsers)
+        try:
+            register(subparsers)
+        except Exception as exc:  # nor one whose registration raises
+            problems.append(f"{ep.name}: failed to register ({type(exc).__name__}: {exc})")
     return problems
 
 

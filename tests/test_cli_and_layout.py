@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import subprocess
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -22,6 +23,25 @@ def test_help_on_every_level(argv: list[str], capsys) -> None:
     assert exc.value.code == 0
     out = capsys.readouterr().out
     assert out.startswith("usage: jetbridge") and len(out) > 200
+
+
+def test_a_plugin_that_fails_to_register_leaves_the_other_commands(monkeypatch: pytest.MonkeyPatch) -> None:
+    import onboard.cli as cli
+
+    class BrokenEntryPoint:
+        name = "broken"
+
+        def load(self) -> Callable[[object], None]:
+            def register(_subparsers: object) -> None:
+                raise RuntimeError("no such device")
+
+            return register
+
+    real = cli.entry_points
+    monkeypatch.setattr(cli, "entry_points", lambda group: [*real(group=group), BrokenEntryPoint()])
+    parser = cli.build_parser()
+    assert "broken: failed to register (RuntimeError: no such device)" in (parser.epilog or "")
+    assert parser.parse_args(["daemon", "mwor", "--config", "x.toml"]).command == "daemon"
 
 
 def test_missing_subcommand_is_an_error_with_usage(capsys) -> None:
