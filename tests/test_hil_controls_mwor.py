@@ -56,6 +56,7 @@ def test_every_control_fails_a_tracking_and_a_fault_cell(tmp_path: Path, control
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # every scenario × fault in one test: about 50 cells
 @pytest.mark.parametrize("control", CONTROLS)
 def test_every_control_fails_every_scenario_and_fault(tmp_path: Path, control: str) -> None:
     """The exhaustive sweep: every scenario × fault that can apply (the harness says why a pair cannot)
