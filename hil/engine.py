@@ -177,7 +177,7 @@ class CellRun:
     daemon_endpoints: dict[str, Any] = field(default_factory=dict)
     relays: list[Any] = field(default_factory=list)
     loads: list[ManagedProcess] = field(default_factory=list)
-    #: the kernel's pty workers raised above the simulator while the cell runs (hil.cpu_layout)
+    #: the kernel's pty workers raised above the load while the cell runs (hil.cpu_layout)
     kernel_workers: KernelWorkers | None = None
     #: monotonic and wall-clock time of the scenario's start (the plan's t = 0), when it started
     t_start: float | None = None
@@ -495,7 +495,7 @@ def run_cell(out_dir: Path, spec: CellSpec, progress: Callable[[str], None] = pr
     return result
 
 
-#: SCHED_FIFO priority of the harness's own thread while a cell runs: above the simulator (40) and
+#: SCHED_FIFO priority of the harness's threads while a tap runs: above the simulator (40) and
 #: the load, below the wire taps' threads (45) and the daemon (50).
 HARNESS_PRIORITY = 44
 #: The interpreter's switch interval (s) while a cell runs: a tap's thread waits at most this long
