@@ -6,6 +6,7 @@ Also runnable as ``python -m hil.cli COMMAND …``.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import signal
 import sys
@@ -17,6 +18,9 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from hil.matrix import Matrix
+
+if importlib.util.find_spec("pybullet") is None:  # every cell starts a simulator: the `sim` extra
+    raise ImportError("the HIL harness needs the 'sim' extra (pip install 'jetbridge[sim]')")
 
 EXIT_USAGE = 2
 

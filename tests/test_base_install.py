@@ -238,7 +238,11 @@ def test_base_wheel_installs_and_runs_the_robot(tmp_path: Path) -> None:
     onboard_commands = sorted(n for n, v in facts["commands"].items() if v.startswith("onboard."))
     assert set(ONBOARD_COMMANDS) <= set(onboard_commands)
 
-    _run([str(jetbridge), "--help"], work)
+    top_help = _run([str(jetbridge), "--help"], work).stdout
+    listed = top_help.split("unavailable in this install:")
+    assert len(listed) == 2, "the base install's --help does not name the PC-only commands it lacks"
+    for pc_command in ("sim", "hil"):  # offered only where they can run: named as unavailable, not listed
+        assert f"{pc_command}: " in " ".join(listed[1].split()) and f"    {pc_command} " not in listed[0], top_help
     from onboard.cli import DAEMONS
 
     for argv in [[name] for name in onboard_commands] + [["daemon", name] for name in DAEMONS] + \

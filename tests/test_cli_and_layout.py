@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -42,6 +43,22 @@ def test_a_plugin_that_fails_to_register_leaves_the_other_commands(monkeypatch: 
     parser = cli.build_parser()
     assert "broken: failed to register (RuntimeError: no such device)" in (parser.epilog or "")
     assert parser.parse_args(["daemon", "mwor", "--config", "x.toml"]).command == "daemon"
+
+
+def test_without_the_sim_extra_sim_and_hil_are_named_unavailable_not_offered() -> None:
+    """A robot's base install lacks pybullet: `jetbridge --help` must not offer commands that cannot run."""
+    probe = ("import importlib.util, sys\n"
+             "real = importlib.util.find_spec\n"
+             "importlib.util.find_spec = lambda name, *a: None if name == 'pybullet' else real(name, *a)\n"
+             "from onboard.cli import build_parser\n"
+             "parser = build_parser()\n"
+             "commands = parser._subparsers._group_actions[0].choices\n"
+             "print(sorted(commands)); print(parser.epilog)\n")
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert run.returncode == 0, run.stderr
+    commands, epilog = run.stdout.splitlines()[:2]
+    assert "'hil'" not in commands and "'sim'" not in commands and "'daemon'" in commands
+    assert "hil: the HIL harness needs the 'sim' extra" in epilog and "sim: the simulators need" in epilog
 
 
 def test_missing_subcommand_is_an_error_with_usage(capsys) -> None:

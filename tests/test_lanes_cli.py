@@ -175,6 +175,12 @@ def test_segnet_method_on_a_real_frame_or_a_clear_error(tmp_path: Path, capsys) 
     (record,) = _records(tmp_path / "out" / lanes_command.JSONL_NAME)
     assert record["method"] == "segnet" and record["found"] and -1.0 < record["offset_m"] < 1.0
 
+    # The same model in OpenCV's DNN engine finds the same lane.
+    assert _lanes(image, "--method", "segnet", "--engine", "opencv", "--out", str(tmp_path / "cv"),
+                  "--threads", "1") == 0
+    (on_opencv,) = _records(tmp_path / "cv" / lanes_command.JSONL_NAME)
+    assert on_opencv["found"] and on_opencv["offset_m"] == pytest.approx(record["offset_m"], abs=0.01)
+
 
 # ------------------------------------------------------------------------------ errors
 @pytest.mark.parametrize(("argv", "message"), [
@@ -184,6 +190,7 @@ def test_segnet_method_on_a_real_frame_or_a_clear_error(tmp_path: Path, capsys) 
     (["{good}", "--method", "ransac", "--camera", "kitti"], "unknown camera 'kitti'"),
     (["{good}", "--method", "ransac", "--calibration", "nowhere.json"], "calibration file nowhere.json not found"),
     (["{good}", "--method", "ransac", "segnet"], "one --method"),
+    (["{good}", "--method", "segnet", "--model", "nosuchnet"], "no model 'nosuchnet'"),
     (["{good}", "--method", "ransac", "--h-samples-from", "nolabels.json"], "label file"),
     (["{good}", "--method", "ransac", "--h-samples-from", "{bad}"], "not UTF-8"),
 ])

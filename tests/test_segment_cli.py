@@ -106,6 +106,18 @@ def test_overlay_is_saved_in_rgb_order(tmp_path: Path) -> None:
     np.testing.assert_array_equal(overlay_rgb, palette[classes])
 
 
+def test_opencv_engine_gives_the_class_map_of_onnxruntime(tmp_path: Path) -> None:
+    """--engine opencv runs the same file in OpenCV's DNN module: the same classes, the engine recorded."""
+    cv2.imwrite(str(tmp_path / "scene.png"), _synthetic(seed=3))
+    maps = {}
+    for engine in ("onnxruntime", "opencv"):
+        out = tmp_path / engine
+        assert _segment(str(tmp_path / "scene.png"), *BASE, "--out", str(out), "--engine", engine) == 0
+        assert json.loads((out / "segment_summary.json").read_text())["engine"] == engine
+        maps[engine] = cv2.imread(str(out / "scene.png"), cv2.IMREAD_UNCHANGED)
+    assert np.mean(maps["onnxruntime"] == maps["opencv"]) > 0.99  # float rounding may flip a boundary pixel
+
+
 def test_folder_of_two_images(tmp_path: Path) -> None:
     images = tmp_path / "images"
     images.mkdir()

@@ -41,6 +41,7 @@ from onboard.perception.lanes.pipeline import METHODS, LanePipeline, LanesConfig
 from onboard.perception.lanes.smoothing import SmoothingConfig
 from onboard.perception.lanes.topview import CAMERA_PROFILES
 from onboard.perception.lanes.types import WORK_HEIGHT, WORK_WIDTH
+from onboard.runtime.models import ENGINES
 
 EXIT_OK, EXIT_ERROR = 0, 2
 JSONL_NAME = "lanes.jsonl"
@@ -165,7 +166,8 @@ def _config(args: argparse.Namespace, method: str, camera: str) -> LanesConfig:
         calibration = Path(calibration)
         if not calibration.is_file():
             raise LanesCommandError(f"calibration file {calibration} not found")
-    return LanesConfig(method=method, camera=camera, calibration=calibration, threads=args.threads)
+    return LanesConfig(method=method, camera=camera, calibration=calibration, threads=args.threads,
+                       engine=args.engine, model=args.model)
 
 
 def _pipeline(config: LanesConfig) -> LanePipeline:
@@ -508,5 +510,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--repeat", type=_count, default=1, metavar="N",
                         help="eval: time every frame N times for the latency figures (default: 1)")
     parser.add_argument("--threads", type=_threads, default=2, metavar="N",
-                        help="onnxruntime threads of the segnet method (default: 2)")
+                        help="inference threads of the segnet method (default: 2)")
+    parser.add_argument("--model", default=LanesConfig.model, metavar="NAME",
+                        help="manifest model of the segnet method, e.g. a precision variant (default: "
+                        f"{LanesConfig.model})")
+    parser.add_argument("--engine", choices=ENGINES, default=LanesConfig.engine,
+                        help="inference engine of the segnet method: onnxruntime, or opencv (OpenCV's DNN module "
+                        f"on the same file) (default: {LanesConfig.engine})")
     parser.set_defaults(func=_main)

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from onboard.perception.segmenter import Segmenter
-from onboard.runtime.models import Manifest, ModelError, SessionConfig, load_model
+from onboard.runtime.models import ENGINES, Manifest, ModelError, SessionConfig, load_model
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov")
@@ -238,7 +238,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     out_dir = Path(args.out)
     check_outputs(sources, out_dir)
     providers = tuple(args.providers or ("cpu",))
-    config = SessionConfig(providers=providers, intra_op_threads=args.threads)
+    config = SessionConfig(providers=providers, intra_op_threads=args.threads, engine=args.engine)
     manifest = Manifest.load(args.manifest)
     model = load_model(args.model, config, manifest)
     segmenter = Segmenter(model)
@@ -285,6 +285,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     summary = {
         "model": model.entry.name,
         "sha256": model.entry.sha256,
+        "engine": args.engine,
         "providers": list(model.providers),
         "intra_op_threads": args.threads,
         "alpha": args.alpha,
@@ -355,6 +356,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="execution provider, best first; repeat for a fallback order, e.g. --provider "
                         "tensorrt --provider cuda. One this onnxruntime lacks is skipped with a warning; CPU "
                         "is always the last resort (choices: cpu, cuda, tensorrt; default: cpu)")
+    parser.add_argument("--engine", choices=ENGINES, default=SessionConfig.engine,
+                        help="inference engine: onnxruntime, or opencv (OpenCV's DNN module on the same file, CPU "
+                        "only; --provider does not apply). `jetbridge bench --select` says which is faster "
+                        f"here (default: {SessionConfig.engine})")
     parser.add_argument("--alpha", type=_alpha, default=0.5,
                         help="weight of the class colours in the overlay, 0..1 (default: 0.5)")
     parser.set_defaults(func=_main)
