@@ -17,6 +17,8 @@ from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING
 
+from core.signals import stop_on_signals
+
 if TYPE_CHECKING:
     from faults.clock import DeviceFaultSchedule
     from faults.plans import FaultPlan
@@ -48,11 +50,7 @@ def _run_mwor(args: argparse.Namespace) -> int:
         return 2
     sim = MworSimulator(config, record=args.record, link=args.link, fault_plan=plan, lidar_link=args.lidar_link)
 
-    def _on_signal(signum: int, _frame: FrameType | None) -> None:
-        sim.stop()
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, _on_signal)
+    stop_signals = stop_on_signals(sim.stop)  # SIGTERM/SIGINT: stop() from a thread, never inside the handler
     arm_fault_start(sim.faults, args.fault_epoch)
     try:
         sim.start()
@@ -71,6 +69,7 @@ def _run_mwor(args: argparse.Namespace) -> int:
     finally:
         figures = sim.figures()
         sim.close()
+        stop_signals.restore()
     log.info("simulator stopped", extra=figures)
     return 0
 
@@ -132,11 +131,7 @@ def _run_quad(args: argparse.Namespace) -> int:
         log.error(str(exc))
         return 2
 
-    def _on_signal(signum: int, _frame: FrameType | None) -> None:
-        sim.stop()
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, _on_signal)
+    stop_signals = stop_on_signals(sim.stop)  # SIGTERM/SIGINT: stop() from a thread, never inside the handler
     signal.signal(signal.SIGUSR1, lambda _signum, _frame: sim.start_scenario())  # the scenario's t = 0
     try:
         sim.start()
@@ -148,6 +143,7 @@ def _run_quad(args: argparse.Namespace) -> int:
     finally:
         figures = sim.figures()
         sim.close()
+        stop_signals.restore()
     log.info("simulator stopped", extra=figures)
     return 0
 

@@ -16,11 +16,11 @@ from __future__ import annotations
 import argparse
 import gc
 import logging
-import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from types import FrameType
+
+from core.signals import stop_on_signals
 
 
 def _start(text: str) -> tuple[float, float]:
@@ -57,11 +57,7 @@ def _run_sphere(args: argparse.Namespace) -> int:
         log.error(str(exc))
         return 2
 
-    def _on_signal(signum: int, _frame: FrameType | None) -> None:
-        sim.stop()
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, _on_signal)
+    stop_signals = stop_on_signals(sim.stop)  # SIGTERM/SIGINT: stop() from a thread, never inside the handler
     arm_fault_start(sim.faults, args.fault_epoch)
     try:
         sim.start()
@@ -80,6 +76,7 @@ def _run_sphere(args: argparse.Namespace) -> int:
     finally:
         figures = sim.figures()
         sim.close()
+        stop_signals.restore()
     log.info("simulator stopped", extra=figures)
     return 0
 

@@ -22,6 +22,8 @@ class OutputConfig:
     The telemetry log's Foxglove topics (on by default; the pose and ``/tf`` at ``foxglove_pose_hz``)
     and its rotation: a new file every ``rotate_mb`` MB (10⁶ bytes) or ``rotate_s`` s, the run's
     files kept within ``budget_mb`` MB (needs ``rotate_mb``); unset = no rotation (docs/telemetry.md).
+    ``live_port``: every telemetry message also served live to Foxglove over WebSocket on
+    ``live_host:live_port`` (the ``live`` extra; unset = off).
     A daemon with more outputs extends it (a dataclass deriving from this one)."""
 
     telemetry: Path | None = None
@@ -32,9 +34,16 @@ class OutputConfig:
     rotate_mb: float | None = bounded(None, gt=0.0, doc="start a new telemetry file at this size (MB)")
     rotate_s: float | None = bounded(None, gt=0.0, doc="start a new telemetry file at this age (s)")
     budget_mb: float | None = bounded(None, gt=0.0, doc="disk budget of the telemetry files (MB; needs rotate_mb)")
+    live_port: int | None = bounded(None, ge=0, le=65535,
+                                    doc="serve the telemetry live to Foxglove on this TCP port (0: any free one)")
+    live_host: str = field(default="127.0.0.1", metadata={"doc": "address the live view listens on"})
 
     def __post_init__(self) -> None:
         self.rotation  # noqa: B018 (an impossible rotation is a configuration error, found at load time)
+        if self.live_port is not None and self.telemetry is None:
+            raise ValueError("live_port serves the telemetry log's messages: set telemetry too")
+        if not self.live_host.strip():
+            raise ValueError("live_host must name an address (e.g. 127.0.0.1, or 0.0.0.0 for every interface)")
 
     @property
     def rotation(self) -> RotationPolicy | None:

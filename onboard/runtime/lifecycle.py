@@ -52,6 +52,7 @@ reports at each scrape. A port that cannot be bound is logged and written to the
 
 from __future__ import annotations
 
+import faulthandler
 import gc
 import signal
 import threading
@@ -66,6 +67,7 @@ from core.clock import Clock, WallClock
 from core.logging import get_logger
 from onboard.runtime.daemon import OutputConfig, daemon_main
 from onboard.runtime.health import HealthReporter, HealthState
+from onboard.runtime.live import LiveServer, LiveServerError
 from onboard.runtime.loop import FixedRateLoop, LoopTick
 from onboard.runtime.metrics import DaemonMetrics, MetricsConfig, MetricsSample
 from onboard.runtime.realtime import RealtimeConfig, RealtimeStatus, apply_realtime
@@ -76,6 +78,9 @@ __all__ = ["LifecycleDaemon", "LifecycleError", "OutputConfig", "Phase"]
 
 ConfigT = TypeVar("ConfigT")
 Phase = Literal["configure", "activate", "active", "deactivate", "finalize"]
+#: A daemon asked to stop and still alive this long later writes every thread's stack to stderr (s;
+#: below the 10 s a supervisor waits before SIGKILL).
+STOP_STACK_DUMP_S = 8.0
 
 
 def _warm_up() -> None:
@@ -260,6 +265,8 @@ class LifecycleDaemon(Generic[ConfigT]):
             self._close_notifier()
             for sig, handler in previous.items():
                 signal.signal(sig, handler)
+            if previous:
+                faulthandler.cancel_dump_traceback_later()
         return code
 
     @classmethod
@@ -274,8 +281,10 @@ class LifecycleDaemon(Generic[ConfigT]):
             return {}
 
         def _on_signal(signum: int, _frame: FrameType | None) -> None:
+            if not self.stop_requested:  # still alive 8 s on (a hung shutdown): every stack into the log
+                faulthandler.dump_traceback_later(STOP_STACK_DUMP_S, exit=False)
             self.log.info("signal received; stopping", extra={"signal": signal.Signals(signum).name})
-            self.request_stop()
+            self.request_stop()  # flags only: a signal handler must take no lock the main thread may hold
 
         return {s: signal.signal(s, _on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
 
@@ -285,7 +294,24 @@ class LifecycleDaemon(Generic[ConfigT]):
         for path in (out.telemetry, out.health):
             if path is not None:
                 path.parent.mkdir(parents=True, exist_ok=True)
-        return TelemetryWriter(out.telemetry, rotation=out.rotation) if out.telemetry is not None else None
+        if out.telemetry is None:
+            return None
+        return TelemetryWriter(out.telemetry, rotation=out.rotation, live=self._open_live(out))
+
+    def _open_live(self, out: OutputConfig) -> LiveServer | None:
+        """The live view of the telemetry, if configured; one that cannot start is a warning, never a
+        reason not to drive (the log is written either way)."""
+        if out.live_port is None:
+            return None
+        try:
+            live = LiveServer(out.live_port, out.live_host, name=f"jetbridge {self.name}")
+        except LiveServerError as exc:
+            self.log.warning("live view unavailable: %s", exc, extra={"live_port": out.live_port})
+            self.health.update(live={"error": str(exc)})
+            return None
+        self.log.info("telemetry live on %s", live.url, extra={"live_url": live.url})
+        self.health.update(live={"url": live.url})
+        return live
 
     def _set_state(self, state: HealthState, **fields: Any) -> None:
         changed = state != self.state

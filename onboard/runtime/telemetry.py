@@ -33,7 +33,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, BinaryIO, NamedTuple
+from typing import TYPE_CHECKING, Any, BinaryIO, NamedTuple
 
 from mcap.data_stream import RecordBuilder
 from mcap.exceptions import EndOfFile, McapError
@@ -43,6 +43,9 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from core.clock import Clock
 from core.jsonutil import json_default, to_jsonable
+
+if TYPE_CHECKING:
+    from onboard.runtime.live import LiveServer
 
 __all__ = ["RotationPolicy", "TelemetryRecord", "TelemetryWriter", "read_telemetry", "read_telemetry_series",
            "rotated_path", "telemetry_files"]
@@ -171,7 +174,9 @@ class TelemetryWriter:
     :class:`RotationPolicy`); with one, a new run keeps the files earlier runs left (a daemon
     restarted after a crash keeps the crashed run's log): it goes on in the next free
     ``NAME.NNNN.mcap`` and the budget counts those files too, deleting the oldest first. Without
-    rotation ``NAME.mcap`` is overwritten and no other file is touched.
+    rotation ``NAME.mcap`` is overwritten and no other file is touched. ``live``: a
+    :class:`~onboard.runtime.live.LiveServer` that every message is republished on as it is written;
+    the writer closes it on :meth:`close`.
     """
 
     def __init__(
@@ -183,12 +188,14 @@ class TelemetryWriter:
         fsync: bool = False,
         metadata: Mapping[str, str] | None = None,
         rotation: RotationPolicy | None = None,
+        live: LiveServer | None = None,
     ) -> None:
         if not flush_interval > 0.0:
             raise ValueError(f"flush_interval must be > 0 s, got {flush_interval}")
         self.path = Path(path)
         self.flush_interval = flush_interval
         self.rotation = rotation
+        self.live = live
         self._wall = clock.wall if clock is not None else time.time
         self._fsync = fsync
         self._metadata = {str(k): str(v) for k, v in metadata.items()} if metadata else None
@@ -276,6 +283,9 @@ class TelemetryWriter:
             self._dirty = True
             if time.monotonic() - self._last_flush >= self.flush_interval:
                 self._flush_now()
+            schema_name, schema = self._topics[topic]
+        if self.live is not None:
+            self.live.publish(topic, schema_name, schema, data, ns)
 
     def flush(self) -> None:
         """Push everything written so far to the OS (and to disk if ``fsync``)."""
@@ -293,6 +303,8 @@ class TelemetryWriter:
                 return
             self._closed = True
             self._finish_file()
+        if self.live is not None:
+            self.live.close()
 
     def __enter__(self) -> TelemetryWriter:
         return self

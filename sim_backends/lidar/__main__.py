@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
 import threading
 import time
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import pybullet as p
 
+from core.signals import stop_on_signals
 from sim_backends.indoor_worlds import WORLDS, build_world
 from sim_backends.lidar.device import RplidarDeviceConfig
 from sim_backends.lidar.simulated import SimLidarConfig, SimulatedRplidar
@@ -45,8 +45,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = SimLidarConfig(device=RplidarDeviceConfig(scan_rate_hz=args.rate, seed=args.seed), seed=args.seed)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop.set)  # the event is set from a thread, never inside the signal handler
     with SimulatedRplidar(pose, cid, cfg, reflectivity=built.reflectivity) as sim:
         if args.endpoints is not None:
             args.endpoints.write_text(json.dumps({"lidar": sim.serial_path}) + "\n")
