@@ -30,7 +30,8 @@ def test_entry_is_complete_and_file_is_small(name: str) -> None:
         assert entry.variant_of in NAMES
 
 
-@pytest.mark.parametrize("name", [n for n in NAMES if "parity" in MANIFEST.entry(n).info])
+@pytest.mark.parametrize("name", [n for n in NAMES if "parity" in MANIFEST.entry(n).info
+                                  and MANIFEST.entry(n).info["task"] == "semantic_segmentation"])
 def test_onnx_runtime_reproduces_the_torch_output_recorded_at_export(name: str) -> None:
     entry = MANIFEST.entry(name)
     parity = np.load(MODELS_DIR / entry.info["parity"]["file"])
@@ -58,3 +59,22 @@ def test_reduced_precision_variant_agrees_with_its_base_on_a_camvid_frame(name: 
     base = Segmenter(load_model(entry.variant_of, SessionConfig(intra_op_threads=1), MANIFEST)).segment(image).classes
     # Quantisation moves decisions only near class boundaries on a real frame.
     assert (reduced == base).mean() > 0.85
+
+
+@pytest.mark.parametrize("name", [n for n in NAMES if MANIFEST.entry(n).info["task"] == "tracking_features"])
+def test_tracker_features_pool_as_the_numpy_roi_align_on_the_published_backbone(name: str) -> None:
+    """The graph's pooled features = the reference RoIAlign on its own feature map, and = the features
+    recorded at build time from the original NanoTrack file."""
+    from models_onnx.tracking.features import POOLED, SAMPLING_RATIO, STRIDE, parity_inputs
+    from onboard.perception.tracking.roi_align import roi_align
+
+    entry = MANIFEST.entry(name)
+    parity = np.load(MODELS_DIR / entry.info["parity"]["file"])
+    crop, rois = parity_inputs(int(parity["seed"]))
+    np.testing.assert_array_equal(rois, parity["rois"])
+    model = load_model(entry, SessionConfig(intra_op_threads=1))
+    outputs = model.run({"crop": crop, "rois": rois})
+    np.testing.assert_allclose(outputs["pooled"], parity["pooled_reference"], atol=1e-4)
+    reference = roi_align(outputs["feature_map"][0], rois, POOLED, 1.0 / STRIDE, SAMPLING_RATIO)
+    np.testing.assert_allclose(outputs["pooled"], reference, atol=1e-4)
+    assert float(parity["pooled_max_abs_difference"]) < 1e-4
