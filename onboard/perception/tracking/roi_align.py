@@ -43,17 +43,17 @@ def roi_align(feature: np.ndarray, rois: np.ndarray, pooled: int, spatial_scale:
     if sampling_ratio < 1:
         raise ValueError("this reference needs a fixed sampling_ratio >= 1")
     feature = np.asarray(feature, np.float64)
-    rois = np.atleast_2d(np.asarray(rois, np.float64))
-    out = np.empty((len(rois), feature.shape[0], pooled, pooled))
+    rois = np.atleast_2d(np.asarray(rois, np.float64)) * spatial_scale - 0.5
+    k = len(rois)
     sub = (np.arange(sampling_ratio) + 0.5) / sampling_ratio  # sub-cell centres within a bin, 0..1
-    cells = np.arange(pooled)
-    for k, (x1, y1, x2, y2) in enumerate(rois):
-        x1, y1, x2, y2 = (v * spatial_scale - 0.5 for v in (x1, y1, x2, y2))
-        bin_w, bin_h = (x2 - x1) / pooled, (y2 - y1) / pooled
-        ys = y1 + (cells[:, None] + sub[None, :]) * bin_h  # pooled × ratio
-        xs = x1 + (cells[:, None] + sub[None, :]) * bin_w
-        y = np.broadcast_to(ys[:, None, :, None], (pooled, pooled, sampling_ratio, sampling_ratio))
-        x = np.broadcast_to(xs[None, :, None, :], (pooled, pooled, sampling_ratio, sampling_ratio))
-        samples = _bilinear(feature, y, x)  # C × pooled × pooled × ratio × ratio
-        out[k] = samples.mean(axis=(3, 4))
-    return out.astype(np.float32)
+    steps = (np.arange(pooled)[:, None] + sub[None, :]).reshape(-1)  # pooled·ratio offsets in bins
+    bin_w = (rois[:, 2] - rois[:, 0]) / pooled
+    bin_h = (rois[:, 3] - rois[:, 1]) / pooled
+    ys = rois[:, 1, None] + steps[None, :] * bin_h[:, None]  # K × (pooled·ratio)
+    xs = rois[:, 0, None] + steps[None, :] * bin_w[:, None]
+    n = pooled * sampling_ratio
+    y = np.broadcast_to(ys[:, :, None], (k, n, n))
+    x = np.broadcast_to(xs[:, None, :], (k, n, n))
+    samples = _bilinear(feature, y, x)  # C × K × n × n
+    samples = samples.reshape(feature.shape[0], k, pooled, sampling_ratio, pooled, sampling_ratio)
+    return samples.mean(axis=(3, 5)).transpose(1, 0, 2, 3).astype(np.float32)
