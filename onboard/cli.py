@@ -27,6 +27,8 @@ DAEMONS: dict[str, tuple[str, str]] = {
                "balance control on a reference path"),
     "lanes": ("onboard.daemons.lanes", "lane detection: camera or video → lane geometry, offset, curvature and "
               "departure warnings per frame"),
+    "track": ("onboard.daemons.track", "object tracking: camera or video → the target's box per frame (the reptile "
+              "meta-tracker or an OpenCV tracker)"),
 }
 
 

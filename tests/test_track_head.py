@@ -103,3 +103,15 @@ def test_pooled_features_of_the_wrong_shape_are_refused() -> None:
     params = head.init_params(4, np.random.default_rng(0))
     with pytest.raises(ValueError, match="K×C×5×5"):
         head.forward(params, np.zeros((3, 4, 7, 7), np.float32))
+
+
+def test_the_folded_scores_are_the_forward_passs_logit_difference() -> None:
+    rng = np.random.default_rng(4)
+    params = head.init_params(6, rng)
+    params["mean5"] = rng.normal(0, 0.1, head.FILTERS).astype(np.float32)
+    params["var6"] = rng.uniform(0.5, 2.0, head.FILTERS).astype(np.float32)
+    params["be5"] = rng.normal(0, 0.2, head.FILTERS).astype(np.float32)
+    params["wf"] = rng.normal(0, 0.3, (head.FILTERS, 2)).astype(np.float32)
+    x = rng.normal(0, 1, (20, 6, head.POOLED, head.POOLED)).astype(np.float32)
+    logits, _ = head.forward(params, x)
+    np.testing.assert_allclose(head.scores(params, x), logits[:, 1] - logits[:, 0], atol=1e-4)

@@ -267,8 +267,8 @@ def ship(out: Path) -> Path:
     return target
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m models_onnx.tracking.train", description=__doc__,
+def main(argv: list[str] | None = None, prog: str = "python -m models_onnx.tracking.train") -> int:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, metavar="DIR")
     parser.add_argument("--iterations", type=int, default=ReptileConfig.iterations)

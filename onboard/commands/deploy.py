@@ -1,6 +1,6 @@
 """``jetbridge deploy install|uninstall``: a daemon as a systemd service on the robot computer.
 
-``jetbridge deploy install --robot mwor|quad|sphere|lanes [--root DIR] [--user NAME] [--dry-run]``
+``jetbridge deploy install --robot mwor|quad|sphere|lanes|track [--root DIR] [--user NAME] [--dry-run]``
 writes, under ``--root`` (default ``/``; a staging tree for an image or a test):
 
 * ``etc/systemd/system/jetbridge-<robot>.service``: ``Type=notify`` with ``WatchdogSec=`` (the
@@ -140,6 +140,10 @@ ROBOTS: dict[str, Profile] = {
         address_families=("AF_UNIX", "AF_INET", "AF_INET6", "AF_NETLINK", "AF_CAN")),
     "lanes": Profile(
         "lanes", "lane detection: camera or video to lane geometry and departure warnings", control=False,
+        watchdog_s=lambda cfg: math.ceil(max(5.0, cfg.source.frame_timeout_s + 2.0)),
+        stop_timeout_s=lambda cfg: 15.0, groups=("video",), memory_max="2G", nice=10, cpu_weight=50),
+    "track": Profile(
+        "track", "object tracking: camera or video to the target's box per frame", control=False,
         watchdog_s=lambda cfg: math.ceil(max(5.0, cfg.source.frame_timeout_s + 2.0)),
         stop_timeout_s=lambda cfg: 15.0, groups=("video",), memory_max="2G", nice=10, cpu_weight=50),
 }

@@ -583,6 +583,10 @@ def _join_negative_init(argv: list[str]) -> list[str]:
 
 def _dispatch(args: argparse.Namespace) -> int:
     prog = args.track_prog
+    if args.target == "train":  # the head's offline meta-training (PC side; models_onnx.tracking.train)
+        from models_onnx.tracking.train import main as train_main
+
+        return train_main(args.rest, prog=f"{prog} train")
     if args.target == "eval":
         prog, sub = f"{prog} eval", _eval_parser(f"{prog} eval")
         parsed = sub.parse_args(args.rest)
@@ -613,9 +617,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "  of frames with IoU > t; precision = fraction of frames with centre error <= 20 px. Writes\n"
             f"  OUT/<tracker>/<sequence>.txt, {EVAL_JSON}, {EVAL_MD} and plots (with matplotlib).\n"
             "  `jetbridge track eval --help` for the options.\n\n"
+            "jetbridge track train --out DIR [--iterations N] [--resume] [--ship]\n"
+            "  Reptile meta-training of the reptile tracker's head on synthetic sequences made from CamVid\n"
+            "  objects (never the OTB sequences); resumable; `jetbridge track train --help` for the rest.\n\n"
             f"Trackers: {', '.join(TRACKERS)}.\n"
             "Exit status 0, or 2 with a one-line reason on a bad input."))
-    parser.add_argument("target", metavar="INPUT|eval", help="a video file or folder of images, or `eval`")
+    parser.add_argument("target", metavar="INPUT|eval|train",
+                        help="a video file or folder of images, or `eval`, or `train`")
     rest = parser.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     rest.required = False  # may be empty; without this a missing INPUT is reported as two missing arguments
     parser.set_defaults(func=_dispatch, track_prog=parser.prog)

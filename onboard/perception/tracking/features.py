@@ -76,9 +76,9 @@ class FeaturePooler:
         s = region.scale
         matrix = np.array([[s, 0.0, -(region.cx - region.side / 2) * s],
                            [0.0, s, -(region.cy - region.side / 2) * s]])
-        mean = frame_rgb.reshape(-1, 3).mean(axis=0)
+        mean = cv2.mean(frame_rgb)[:3]
         patch = cv2.warpAffine(frame_rgb, matrix, (CROP_SIZE, CROP_SIZE), flags=cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=tuple(float(v) for v in mean))
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=mean)
         return np.ascontiguousarray(patch[:, :, ::-1].transpose(2, 0, 1)[None], dtype=np.float32)
 
     def pool(self, frame_rgb: np.ndarray, region: SearchRegion, boxes: np.ndarray) -> np.ndarray:

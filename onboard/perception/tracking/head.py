@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
 
 __all__ = ["TRAINED", "Adam", "AdamConfig", "Params", "forward", "init_params", "interpolate",
            "loss_and_grads", "scores"]
@@ -51,9 +52,8 @@ def init_params(channels: int, rng: np.random.Generator) -> Params:
 def _patches(x: np.ndarray) -> np.ndarray:
     """K×C×5×5 → K×9×(C·3·3): the 3×3 neighbourhood of each of conv5's 3×3 output positions."""
     k, c = x.shape[:2]
-    cols = [x[:, :, oy:oy + KERNEL, ox:ox + KERNEL].reshape(k, c * KERNEL * KERNEL)
-            for oy in range(OUT) for ox in range(OUT)]
-    return np.stack(cols, axis=1)
+    windows = sliding_window_view(x, (KERNEL, KERNEL), axis=(2, 3))  # K×C×oy×ox×ky×kx
+    return np.ascontiguousarray(windows.transpose(0, 2, 3, 1, 4, 5)).reshape(k, OUT * OUT, c * KERNEL * KERNEL)
 
 
 @dataclass
@@ -88,9 +88,17 @@ def forward(params: Params, x: np.ndarray) -> tuple[np.ndarray, _Cache]:
 
 
 def scores(params: Params, x: np.ndarray) -> np.ndarray:
-    """Target score (logit of target − logit of background) of each candidate: K."""
-    logits, _ = forward(params, x)
-    return logits[:, 1] - logits[:, 0]
+    """Target score (logit of target − logit of background) of each candidate: K. The same function
+    as :func:`forward`, with each BN folded into its convolution and no record for a backward pass."""
+    if x.ndim != 4 or x.shape[2:] != (POOLED, POOLED):
+        raise ValueError(f"pooled features must be K×C×{POOLED}×{POOLED}, got {x.shape}")
+    scale5 = params["g5"] / np.sqrt(params["var5"] + BN_EPS)
+    scale6 = params["g6"] / np.sqrt(params["var6"] + BN_EPS)
+    a5 = np.maximum(_patches(x) @ (params["w5"] * scale5) + ((params["b5"] - params["mean5"]) * scale5
+                                                             + params["be5"]), 0.0)
+    a6 = np.maximum(a5 @ (params["w6"] * scale6) + ((params["b6"] - params["mean6"]) * scale6 + params["be6"]), 0.0)
+    difference = params["wf"][:, 1] - params["wf"][:, 0]
+    return a6.max(axis=1) @ difference + (params["bf"][1] - params["bf"][0])
 
 
 def loss_and_grads(params: Params, x: np.ndarray, labels: np.ndarray) -> tuple[float, Params]:

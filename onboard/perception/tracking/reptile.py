@@ -6,7 +6,9 @@ steps (lr 0.001, β₁ = 0, β₂ = 0.999) from the meta-learned initialisation;
 regressor fitted on boxes with IoU ≥ 0.6. Each next frame: 256 candidates around the last box
 (σ = 0.3·r in translation, 1.05^(0.5·N(0,1)) in scale), scored by the head; the target is the
 mean of the 5 best, its score their mean score; on success (score > 0) the regressor refines
-it and 32 positives / 96 negatives (IoU ≥ 0.7 / ≤ 0.3) around it join the memory; then the
+it and up to 32 positives / 96 negatives (IoU ≥ 0.7 / ≤ 0.3 with it) join the memory: the
+positives from the candidates, the negatives from 192 wider boxes pooled in the same call (one
+backbone run and one RoiAlign a frame, where MDNet draws fresh samples around the result); then the
 schedule of ``onboard.perception.tracking.online`` (short-term on failure, long-term every 10th
 frame).
 """
@@ -24,7 +26,7 @@ from onboard.perception.tracking.bbox_regression import BoxRegressor, BoxRegress
 from onboard.perception.tracking.features import FeaturePooler, search_region
 from onboard.perception.tracking.online import OnlineConfig, SampleMemory, Update, next_update
 from onboard.perception.tracking.samples import SampleSpec, draw, draw_by_iou
-from onboard.perception.tracking.types import Box, TrackerError
+from onboard.perception.tracking.types import Box, TrackerError, iou
 
 __all__ = ["FEATURE_MODEL", "HEAD_INIT", "ReptileTracker", "ReptileTrackerConfig", "load_head"]
 
@@ -46,6 +48,7 @@ class ReptileTrackerConfig:
     first_negative_max_iou: float = 0.5
     update_positives: int = 32
     update_negatives: int = 96
+    negative_proposals: int = 192  # boxes pooled beside the candidates, for the frame's negatives
     positive_min_iou: float = 0.7
     negative_max_iou: float = 0.3
     positive_spec: SampleSpec = field(default_factory=lambda: SampleSpec("gaussian", 0.1, 1.3, 1.0))
@@ -191,7 +194,9 @@ class ReptileTracker:
         height, width = frame.shape[:2]
         self.frame_index += 1
         candidates = draw(self.box, cfg.candidates, cfg.candidate_spec, self.rng, (width, height))
-        features = self.pooler.pool(frame, search_region(self.box), candidates)
+        proposals = draw(self.box, cfg.negative_proposals, cfg.negative_spec, self.rng, (width, height))
+        pooled = self.pooler.pool(frame, search_region(self.box), np.concatenate([candidates, proposals]))
+        features, proposal_features = pooled[: len(candidates)], pooled[len(candidates):]
         score = head.scores(self.params, features)
         best = np.argsort(-score)[: cfg.top_k]
         target = candidates[best].mean(axis=0)
@@ -202,11 +207,13 @@ class ReptileTracker:
         else:
             refined = target
         found = Box(*(float(v) for v in refined)).clipped(width, height)
-        if success:
-            around = Box(*(float(v) for v in target)).clipped(width, height)
-            _, _, pos, neg = self._collect(around, (width, height), cfg.negative_max_iou, cfg.update_positives,
-                                           cfg.update_negatives)
-            self.memory.add(self.frame_index, pos, neg)
+        if success:  # this frame's samples, from the one pooling call: candidates and proposals by IoU
+            pos_ok = iou(candidates, target) >= cfg.positive_min_iou
+            neg_ok = iou(proposals, target) <= cfg.negative_max_iou
+            pos = features[pos_ok][self.rng.permutation(int(pos_ok.sum()))[: cfg.update_positives]]
+            neg = proposal_features[neg_ok][self.rng.permutation(int(neg_ok.sum()))[: cfg.update_negatives]]
+            if len(pos) and len(neg):
+                self.memory.add(self.frame_index, pos, neg)
         update = next_update(self.frame_index, self.last_score, cfg.online)
         if update == "long_term" and not cfg.long_term_updates:
             update = None
