@@ -145,6 +145,44 @@ def test_lost_link_is_safe_then_active_again(lockstep, tmp_path: Path, published
     assert _events(tmp_path) == ["started", "link_lost", "link_restored", "stopped"]
 
 
+def test_a_burst_of_corrupt_packets_costs_a_control_period_not_the_reconnect_period(
+        lockstep, tmp_path: Path, published: list[dict], realtime: FakeRealtime) -> None:
+    """Three corrupted answers in a row on a live line: the link counts as lost (safe, wheels
+    stopped), and the first reopen comes at the next step, so tracking resumes within a few
+    periods instead of after ``reconnect_period_s`` (0.5 s)."""
+    from drivers.opencr.errors import CommError
+
+    clock, sim = lockstep
+    daemon = MworDaemon(_config(tmp_path, sim.serial_path, duration=3.0), clock=clock)
+    t0 = clock.now()
+    times: dict[str, float] = {}
+
+    def corrupt_three() -> None:
+        real = daemon.client.read_state
+        left = [3]
+
+        def read_state() -> Any:
+            if left[0]:
+                left[0] -= 1
+                raise CommError(-3002, "read_state (id 200)")
+            daemon.client.read_state = real  # type: ignore[method-assign]
+            return real()
+
+        daemon.client.read_state = read_state  # type: ignore[method-assign]
+
+    def watch(_t_old: float, t_new: float) -> None:
+        if not daemon.link_up and "lost" not in times:
+            times["lost"] = t_new
+        if "lost" in times and daemon.link_up and "restored" not in times:
+            times["restored"] = t_new
+
+    _at(clock, t0 + 1.0, corrupt_three)
+    clock.add_listener(watch)
+    assert daemon.run() == 0
+    assert daemon.link_losses == 1 and _events(tmp_path) == ["started", "link_lost", "link_restored", "stopped"]
+    assert times["restored"] - times["lost"] <= 3 * 0.02 + 1e-6  # within three 50 Hz periods
+
+
 def test_unplugged_port_is_lost_at_once(tmp_path: Path, published: list[dict],
                                         realtime: FakeRealtime) -> None:
     # A port that is gone (LinkLostError) is not retried max_consecutive_failures times.

@@ -17,8 +17,8 @@ control step, and when the read stream fails; after ``safety.max_consecutive_fai
 failed transactions, or at once when the driver reports the link itself gone
 (:class:`drivers.base.LinkLostError`: the port unplugged or hung up), the link counts as lost:
 the daemon goes ``safe``, stops sending heartbeats (so the firmware holds the wheels at zero even
-if a write gets through) and reopens the port every ``opencr.reconnect_period_s`` until the board
-answers again, then resumes tracking (``active``).
+if a write gets through) and reopens the port at the next step, then every
+``opencr.reconnect_period_s`` until the board answers again, then resumes tracking (``active``).
 
 Mapping (``onboard.daemons.mwor_mapping``): with a ``[lidar]`` table the daemon reads the RPLIDAR
 (scans polled from the driver's queue, never waited for; the port opened and reopened on a supervisor
@@ -544,7 +544,9 @@ class MworDaemon(LifecycleDaemon[MworConfig]):
         if (gone or self.failures >= self.config.safety.max_consecutive_failures) and self.link_up:
             self.link_up = False
             self.link_losses += 1
-            self._last_reconnect = now
+            # The first reopen at the next step: a burst of corrupted packets on a live line costs one
+            # control period, not reconnect_period_s; a board that stays away is retried at that period.
+            self._last_reconnect = -math.inf
             self.log.error("OpenCR link lost; wheels commanded to stop, heartbeat withheld, reconnecting",
                            extra={"error": self.last_error, "port": self.config.opencr.port})
             if self.telemetry is not None:
