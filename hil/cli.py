@@ -106,6 +106,19 @@ def _run(args: argparse.Namespace) -> int:
     if args.resume is not None and not args.resume.is_dir():
         print(f"error: --resume {args.resume}: no such run folder", file=sys.stderr)
         return EXIT_USAGE
+    if args.daemon_command is not None:
+        from hil.engine import DAEMON_COMMAND_ENV
+
+        command = args.daemon_command.expanduser().resolve()
+        if args.cluster:
+            print("error: --daemon-command names an executable of this machine; it cannot go with --cluster",
+                  file=sys.stderr)
+            return EXIT_USAGE
+        if not (command.is_file() and os.access(command, os.X_OK)):
+            print(f"error: --daemon-command {args.daemon_command}: not an executable file", file=sys.stderr)
+            return EXIT_USAGE
+        os.environ[DAEMON_COMMAND_ENV] = str(command)  # the cells' worker processes inherit it
+        print(f"daemons from {command}", flush=True)
     cores = len(os.sched_getaffinity(0))
     if not args.cluster and (args.jobs or 1) * 2 > cores:
         print(f"warning: --jobs {args.jobs} on {cores} cores: each cell keeps a simulator and a daemon busy, so "
@@ -217,6 +230,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     run.add_argument("--cluster", metavar="ADDRESS",
                      help="run the cells on the Dask distributed scheduler at ADDRESS (e.g. tcp://10.0.0.5:8786); "
                      "each cell's folder is copied back here. Needs the 'cluster' extra")
+    run.add_argument("--daemon-command", type=Path, metavar="JETBRIDGE",
+                     help="run the daemons with this jetbridge executable instead of this install's (e.g. the "
+                     "robot's base install, /opt/robot-venv/bin/jetbridge); the simulators and judges stay here")
     run.add_argument("--list", action="store_true", help="list the matrix's (selected) cells and exit")
     legacy = run.add_argument_group("single MWOR cell (as `jetbridge hil mwor`; any of these runs that instead of "
                                     "a matrix)")

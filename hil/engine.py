@@ -261,6 +261,17 @@ def jetbridge_command() -> list[str]:
     return [sys.executable, "-m", "onboard.cli"]
 
 
+#: A ``jetbridge`` executable the cells run the daemons from instead of this install's (e.g. the
+#: robot's base install in another virtual environment); ``jetbridge hil run --daemon-command``.
+DAEMON_COMMAND_ENV = "JETBRIDGE_HIL_DAEMON"
+
+
+def daemon_command() -> list[str]:
+    """The ``jetbridge`` that runs the daemons: ``$JETBRIDGE_HIL_DAEMON`` when set, else this install's."""
+    override = os.environ.get(DAEMON_COMMAND_ENV)
+    return [override] if override else jetbridge_command()
+
+
 class RobotHarness:
     """What the engine needs of one robot. Subclasses set the class attributes and fill the hooks
     ``simulator_argv``, ``daemon_config``, ``run_scenario`` and ``judge`` (the rest have defaults)."""
@@ -344,7 +355,7 @@ class RobotHarness:
         raise NotImplementedError
 
     def daemon_argv(self, run: CellRun, config_path: Path) -> list[str]:
-        return [*jetbridge_command(), "daemon", self.robot, "--config", str(config_path)]
+        return [*daemon_command(), "daemon", self.robot, "--config", str(config_path)]
 
     def control_argv(self, run: CellRun, control: str, config_path: Path) -> list[str]:
         """The command line of a negative control daemon (``controls``; "idle" is generic)."""

@@ -261,6 +261,23 @@ def test_base_wheel_installs_and_runs_the_robot(tmp_path: Path) -> None:
     print(f"the base install's MWOR daemon drove the simulated base {moved:.2f} m")
     assert moved > 0.25  # a line at 0.2 m/s for about 3 s, judged from the simulator's physics
 
+    # Every control daemon of the base install through the HIL engine: the quick matrix's tracking
+    # cell of each robot with the daemons taken from the base install (--daemon-command), judged
+    # from the simulators' ground truth by this environment's harness.
+    cells = ("mwor-figure-eight", "quad-takeoff-land", "sphere-line-centre-motion")
+    hil = subprocess.run([sys.executable, "-m", "hil.cli", "run", "--matrix", "quick", "--daemon-command",
+                          str(jetbridge), "--out", str(work / "hil"), *(f"--only={c}" for c in cells)],
+                         capture_output=True, text=True, timeout=900, cwd=work, env=_clean_env())
+    assert hil.returncode == 0, f"{hil.stdout[-3000:]}\n{hil.stderr[-3000:]}"
+    assert f"daemons from {jetbridge.resolve()}" in hil.stdout
+    results = json.loads((work / "hil" / "results.json").read_text())
+    verdicts = {c["name"]: c["passed"] for c in results["cells"]}
+    assert verdicts == dict.fromkeys(cells, True), verdicts
+    for cell in cells:
+        log = (work / "hil" / cell / "daemon.log").read_text()
+        assert log and "Traceback" not in log
+    print(f"the base install's daemons passed {', '.join(cells)} under HIL")
+
     # The daemon's own log exports on the robot as CSV; a plot asks for the sim extra.
     _run([str(jetbridge), "log", "export", str(work / "daemon.mcap"), "--csv", str(work / "csv")], work)
     assert (work / "csv" / "mwor.cmd.csv").stat().st_size > 0

@@ -466,3 +466,23 @@ def test_real_matrix_end_to_end_all_three_robots(tmp_path: Path) -> None:
         assert list(record.folder.glob("*.png")), record.cell.name
     page = (tmp_path / "run" / "report.html").read_text()
     assert page.count("data:image/png;base64,") >= 6
+
+
+def test_daemons_run_from_the_named_jetbridge(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """``--daemon-command`` (its environment variable): the daemons come from another install, the
+    simulators and the judges stay with this one; a path that is not an executable is refused."""
+    from hil.cli import main as hil_main
+    from hil.engine import DAEMON_COMMAND_ENV, daemon_command, jetbridge_command
+
+    monkeypatch.delenv(DAEMON_COMMAND_ENV, raising=False)
+    assert daemon_command() == jetbridge_command()
+    monkeypatch.setenv(DAEMON_COMMAND_ENV, "/opt/robot/bin/jetbridge")
+
+    class Harness(RobotHarness):
+        robot = "mwor"
+
+    argv = Harness.daemon_argv(Harness.__new__(Harness), None, tmp_path / "mwor.toml")  # type: ignore[arg-type]
+    assert argv == ["/opt/robot/bin/jetbridge", "daemon", "mwor", "--config", str(tmp_path / "mwor.toml")]
+    not_executable = tmp_path / "jetbridge"
+    not_executable.write_text("#!/bin/sh\n")
+    assert hil_main(["run", "--matrix", "full", "--only", "mwor-line", "--daemon-command", str(not_executable)]) == 2
