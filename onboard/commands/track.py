@@ -350,16 +350,21 @@ def eval_markdown(report: dict[str, Any]) -> str:
              "IoU > t) and precision at 20 px (centre error <= 20 px), in %; frames/s of the tracker's update "
              "alone, and of the whole pass (image reading included). Mean: AUC and P@20 averaged over sequences, "
              "frames/s pooled over all frames.", "",
-             "| tracker | sequence | frames | AUC % | P@20 % | frames/s (update) | frames/s (whole pass) | failures |",
-             "|---|---|---|---|---|---|---|---|"]
+             "| tracker | sequence | frames | AUC % | P@20 % | frames/s (update) | frames/s (whole pass) | "
+             "update p50 / p95 / p99 ms | failures |",
+             "|---|---|---|---|---|---|---|---|---|"]
+
+    def latency(row: dict[str, Any]) -> str:
+        return " / ".join(_num(row.get(f"update_{q}_ms")) for q in ("p50", "p95", "p99"))
+
     for name, entry in report["trackers"].items():
         for seq, row in entry["sequences"].items():
             lines.append(f"| {name} | {seq} | {row['frames']} | {_pct(row['auc'])} | {_pct(row['precision_20'])} | "
-                         f"{_num(row['fps'])} | {_num(row['wall_fps'])} | {row['failures']} |")
+                         f"{_num(row['fps'])} | {_num(row['wall_fps'])} | {latency(row)} | {row['failures']} |")
         mean = entry["mean"]
         lines.append(f"| **{name}** | **mean** | {mean['frames']} | **{_pct(mean['auc'])}** | "
                      f"**{_pct(mean['precision_20'])}** | {_num(mean['fps'])} | {_num(mean['wall_fps'])} | "
-                     f"{mean['failures']} |")
+                     f"{latency(mean)} | {mean['failures']} |")
     if report["unavailable"]:
         lines += ["", "Unavailable here: " + "; ".join(f"{n} ({r})" for n, r in report["unavailable"].items())]
     return "\n".join(lines) + "\n"
@@ -428,6 +433,7 @@ def run_eval(args: argparse.Namespace) -> int:
         rows: dict[str, Any] = {}
         scores: list[SequenceScore] = []
         updates = update_s = frames = wall = 0.0
+        all_updates: list[np.ndarray] = []
         for sequence in sequences:
             tracker = make_tracker(name, options)
             progress = Progress(f"track eval: {name} {sequence.name}", interval_s=math.inf)
@@ -438,6 +444,7 @@ def run_eval(args: argparse.Namespace) -> int:
             scores.append(score)
             updates += len(result.update_s)
             update_s += float(np.sum(result.update_s))
+            all_updates.append(np.asarray(result.update_s, float))
             frames += result.frames
             wall += wall_s
             _write_boxes(folder / f"{sequence.name}.txt", result.boxes)
@@ -452,6 +459,7 @@ def run_eval(args: argparse.Namespace) -> int:
                 "failure": None if result.failure is None else {"frame": result.failure.frame + 1,
                                                                 "error": result.failure.error},
                 "lost_frames": getattr(tracker, "lost", None), "init_s": result.init_s,
+                **_latency_ms(result.update_s),
                 "success_curve": score.success, "precision_curve": score.precision,
             }
         auc, p20 = mean_score(scores)
@@ -460,6 +468,8 @@ def run_eval(args: argparse.Namespace) -> int:
         trackers[name] = {"sequences": rows, "mean": {
             "auc": auc, "precision_20": p20, "fps": updates / update_s if update_s > 0 else math.nan,
             "wall_fps": frames / wall if wall > 0 else math.nan,
+            **_latency_ms(np.concatenate(all_updates) if all_updates else np.zeros(0)),
+            "peak_rss_mib": _peak_rss_mib(),
             "frames": sum(r["frames"] for r in rows.values()), "failures": sum(r["failures"] for r in rows.values()),
             "success_curve": curves[name][0], "precision_curve": curves[name][1]}}
 
@@ -516,6 +526,23 @@ def _common(p: argparse.ArgumentParser) -> None:
 METRIC = ("The score is the OTB one-pass evaluation: the tracker starts from the first frame's ground truth and runs "
           "to the end; success AUC is the mean, over IoU thresholds t = 0, 0.05, ..., 1, of the fraction of frames "
           "with IoU > t, and precision is the fraction with centre error <= 20 px.")
+
+
+def _latency_ms(update_s: np.ndarray) -> dict[str, float]:
+    """p50/p95/p99 of the per-frame update times (ms; NaN with none)."""
+    values = np.asarray(update_s, float)
+    if values.size == 0:
+        return {"update_p50_ms": math.nan, "update_p95_ms": math.nan, "update_p99_ms": math.nan}
+    p50, p95, p99 = np.percentile(values * 1e3, [50.0, 95.0, 99.0])
+    return {"update_p50_ms": float(p50), "update_p95_ms": float(p95), "update_p99_ms": float(p99)}
+
+
+def _peak_rss_mib() -> float:
+    """The process's peak resident memory so far (MiB; it never decreases, so it covers every
+    tracker run before it)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def _eval_parser(prog: str) -> argparse.ArgumentParser:
