@@ -42,7 +42,7 @@ class SyntheticConfig:
     camera_speed: float = 4.0  # background pan a frame (px, σ)
     occlusion_probability: float = 0.3
     blur_probability: float = 0.25
-    distractor_probability: float = 0.3
+    distractor_probability: float = 0.7  # an object of the same kind near the target, moving too
     photometric: float = 0.15  # brightness/contrast jitter a sequence (±)
 
 
@@ -60,6 +60,7 @@ class SyntheticSequence:
     frames: list[np.ndarray]  # H×W×3 uint8 RGB
     boxes: np.ndarray  # frames×4, x, y, w, h (0-based px)
     kind: str
+    distractors: np.ndarray | None = None  # frames×4, the distractor's boxes (NaN where it is not in view)
 
 
 def objects_in(image: np.ndarray, label: np.ndarray, config: SyntheticConfig) -> list[ObjectCut]:
@@ -93,6 +94,9 @@ class SyntheticSource:
             self.backgrounds.extend(indoor[split == "val"::2])
         if not self.objects:
             raise ValueError(f"no objects found in CamVid {split}")
+        self.by_kind: dict[str, list[ObjectCut]] = {}
+        for cut in self.objects:
+            self.by_kind.setdefault(cut.kind, []).append(cut)
 
 
 def _background(path: Path, config: SyntheticConfig) -> np.ndarray:
@@ -151,18 +155,25 @@ def make_sequence(source: SyntheticSource, rng: np.random.Generator) -> Syntheti
         cam_vx, cam_vy = rng.normal(0, cfg.camera_speed, 2)
         gain = 1.0 + rng.uniform(-cfg.photometric, cfg.photometric)
         bias = rng.uniform(-cfg.photometric, cfg.photometric) * 255
-        distractor = source.objects[int(rng.integers(len(source.objects)))] \
-            if rng.random() < cfg.distractor_probability else None
-        d_pos = rng.uniform([0.1 * cfg.width, 0.1 * cfg.height], [0.9 * cfg.width, 0.9 * cfg.height])
+        distractor = None
+        if rng.random() < cfg.distractor_probability:  # the same kind, 1.2–2.2 sizes from the target
+            same = source.by_kind[cut.kind]
+            distractor = same[int(rng.integers(len(same)))]
+            angle = rng.uniform(0, 2 * np.pi)
+            d_pos = np.array([cx, cy]) + rng.uniform(1.2, 2.2) * size * np.array([np.cos(angle), np.sin(angle)])
+            d_vel = rng.normal(0, cfg.speed * size, 2)
         occlude_at = int(rng.integers(1, cfg.frames)) if rng.random() < cfg.occlusion_probability else -1
         blur = rng.random() < cfg.blur_probability
-        frames, boxes = [], []
+        frames, boxes, others = [], [], []
         for t in range(cfg.frames):
             cam_x = float(np.clip(cam_x + cam_vx, 0, background.shape[1] - cfg.width))
             cam_y = float(np.clip(cam_y + cam_vy, 0, background.shape[0] - cfg.height))
             frame = background[int(cam_y):int(cam_y) + cfg.height, int(cam_x):int(cam_x) + cfg.width].copy()
+            other = None
             if distractor is not None:
-                _paste(frame, distractor, d_pos[0], d_pos[1], scale)
+                other = _paste(frame, distractor, d_pos[0], d_pos[1], scale * float(rng.uniform(0.98, 1.02)))
+                d_vel = 0.8 * d_vel + 0.2 * rng.normal(0, cfg.speed * size, 2)
+                d_pos = np.clip(d_pos + d_vel, [0, 0], [cfg.width, cfg.height])
             pasted = _paste(frame, cut, cx, cy, scale)
             if pasted is None or pasted[1] < 0.6 or min(pasted[0][2:]) < 8:
                 break
@@ -176,6 +187,7 @@ def make_sequence(source: SyntheticSource, rng: np.random.Generator) -> Syntheti
                 frame = _motion_blur(frame, rng)
             frames.append(np.clip(frame.astype(np.float32) * gain + bias, 0, 255).astype(np.uint8))
             boxes.append(box)
+            others.append(other[0] if other is not None else np.full(4, np.nan))
             vx, vy = 0.8 * vx + 0.2 * rng.normal(0, cfg.speed * size), 0.8 * vy + 0.2 * rng.normal(0, cfg.speed * size)
             cx, cy = cx + vx, cy + vy
             if not 0.1 * cfg.width < cx < 0.9 * cfg.width:  # turned back at the frame's edge
@@ -184,7 +196,8 @@ def make_sequence(source: SyntheticSource, rng: np.random.Generator) -> Syntheti
                 vy = -vy
             scale *= float(np.exp(rng.normal(0, cfg.scale_rate)))
         if len(boxes) == cfg.frames:
-            return SyntheticSequence(frames, np.array(boxes), cut.kind)
+            return SyntheticSequence(frames, np.array(boxes), cut.kind,
+                                     np.array(others) if distractor is not None else None)
     raise RuntimeError("could not place an object in 50 tries (are the CamVid objects tiny?)")
 
 

@@ -4,8 +4,10 @@ head and Adam the robot runs online.
     python -m models_onnx.tracking.train --out runs/reptile [--iterations 6000] [--resume] [--seed 0]
 
 Per iteration one task: a synthetic sequence (``models_onnx.tracking.synthetic``, objects and
-backgrounds of CamVid's train split and half the indoor photos), 64 positives (IoU ≥ 0.7) and 192
-negatives (IoU ≤ 0.5) pooled from two of its frames through the frozen feature model, each frame's
+backgrounds of CamVid's train split and half the indoor photos; in 70 % of them an object of the
+same kind moves near the target), 64 positives (IoU ≥ 0.7) and 192 negatives (IoU ≤ 0.5, a quarter
+of them on that distractor when it is in view) pooled from two of its frames through the frozen
+feature model, each frame's
 search region centred on the box of the frame before (as tracking sees it); ``inner_steps`` Adam
 steps on conv5–FC from θ give θ̃; then θ ← θ + ε(θ̃ − θ), ε annealed linearly. The BN statistics
 follow the tasks' activations (a running mean, fixed within a task).
@@ -72,14 +74,23 @@ class ReptileConfig:
 
 
 def _pool_task(pooler: FeaturePooler, frames: list[np.ndarray], boxes: np.ndarray, frame: int, n_pos: int,
-               n_neg: int, neg_max_iou: float, rng: np.random.Generator,
-               pos_min_iou: float = 0.7) -> tuple[np.ndarray, np.ndarray]:
-    """Positives and negatives of ``frame`` pooled from the search region of the box before it."""
+               n_neg: int, neg_max_iou: float, rng: np.random.Generator, pos_min_iou: float = 0.7,
+               distractors: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Positives and negatives of ``frame`` pooled from the search region of the box before it; where
+    the sequence has a distractor in view, a quarter of the negatives are boxes on it (the object of
+    the same kind the head must tell from the target)."""
     box = Box(*boxes[frame])
     previous = Box(*boxes[max(frame - 1, 0)])
     size = (frames[frame].shape[1], frames[frame].shape[0])
     pos = draw_by_iou(box, n_pos, POSITIVE, rng, min_iou=pos_min_iou, frame_size=size)
-    neg = draw_by_iou(box, n_neg, NEGATIVE, rng, max_iou=neg_max_iou, frame_size=size)
+    other = None if distractors is None else distractors[frame]
+    if other is not None and np.isfinite(other).all():
+        on_other = draw(Box(*other), 4 * (n_neg // 4), POSITIVE, rng, size)
+        on_other = on_other[iou(on_other, boxes[frame]) <= neg_max_iou][: n_neg // 4]
+        rest = draw_by_iou(box, n_neg - len(on_other), NEGATIVE, rng, max_iou=neg_max_iou, frame_size=size)
+        neg = np.concatenate([on_other, rest])
+    else:
+        neg = draw_by_iou(box, n_neg, NEGATIVE, rng, max_iou=neg_max_iou, frame_size=size)
     pooled = pooler.pool(frames[frame], search_region(previous), np.concatenate([pos, neg]))
     return pooled[:n_pos], pooled[n_pos:]
 
@@ -193,9 +204,10 @@ def train(out: Path, config: ReptileConfig, resume: bool, threads: int = 2,
         frame_b = int(rng.integers(1, len(sequence.frames)))
         half_p, half_n = config.positives // 2, config.negatives // 2
         pos_a, neg_a = _pool_task(pooler, sequence.frames, sequence.boxes, 0, half_p, half_n,
-                                  config.negative_max_iou, rng, config.positive_min_iou)
+                                  config.negative_max_iou, rng, config.positive_min_iou, sequence.distractors)
         pos_b, neg_b = _pool_task(pooler, sequence.frames, sequence.boxes, frame_b, config.positives - half_p,
-                                  config.negatives - half_n, config.negative_max_iou, rng, config.positive_min_iou)
+                                  config.negatives - half_n, config.negative_max_iou, rng, config.positive_min_iou,
+                                  sequence.distractors)
         features = np.concatenate([pos_a, pos_b, neg_a, neg_b])
         _update_bn(params, features, config.bn_momentum, first=iteration == 0)
         adapted = {k: v.copy() for k, v in params.items()}
