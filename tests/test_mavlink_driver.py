@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import random
@@ -175,6 +176,34 @@ def test_dead_link_times_out_after_retries(rig_factory) -> None:
         rig.client.arm()
     assert rig.client.stats.commands_sent - sent_before == 3
     rig.client.wait_for(lambda: not rig.client.link_alive(), 5.0, "link lost")
+
+
+class _AcksLost(dict):
+    """Every COMMAND_ACK lost on the way back (the commands themselves get through)."""
+
+    def __setitem__(self, key: object, value: object) -> None:
+        pass
+
+
+def test_a_command_whose_ack_is_lost_is_accepted_from_its_effect(rig_factory) -> None:
+    """On a lossy link the ACK is lost as often as the command: arm, mode and land count as accepted
+    once the heartbeat shows their effect; a command with no visible effect still times out."""
+    rig = rig_factory()
+    _ready(rig)
+    # 3 sends of 0.8 s: the 1 Hz heartbeat and EXTENDED_SYS_STATE show the effect within them
+    rig.client.config = dataclasses.replace(rig.client.config, command_timeout_s=0.8)
+    rig.client._acks = _AcksLost()
+    rig.client.arm()
+    assert rig.client.armed() and rig.client.stats.commands_confirmed_by_state == 1
+    rig.client.takeoff()
+    rig.client.wait_for(lambda: rig.client.landed_state() == 2, 10.0, "in the air")
+    rig.client.land()
+    assert (rig.client.mode() is Px4Mode.AUTO_LAND or rig.client.landed_state() == 4)
+    assert rig.client.stats.commands_confirmed_by_state == 3
+    sent = rig.client.stats.commands_sent
+    with pytest.raises(CommandTimeoutError, match=r"3 sends of 0\.80 s"):
+        rig.client.set_message_interval(33, 0.1)  # accepted by the autopilot, but nothing in the heartbeat shows it
+    assert rig.client.stats.commands_sent - sent == 3
 
 
 def test_no_autopilot() -> None:

@@ -227,6 +227,8 @@ class LinkStats:
     heartbeats_sent: int = 0
     commands_sent: int = 0
     command_retries: int = 0
+    #: Commands taken as accepted from the autopilot's reported state, their ACK lost.
+    commands_confirmed_by_state: int = 0
     #: COMMAND_LONG → COMMAND_ACK round trips of the last commands.
     command_round_trips: deque[float] = field(default_factory=lambda: deque(maxlen=1000))
     #: Send times of the last setpoints (monotonic s), for rate and jitter.
@@ -569,11 +571,15 @@ class MavlinkClient(DriverClient):
 
     # -- commands ----------------------------------------------------------------------------
     def command_long(self, command: int, params: tuple[float, ...] = (), timeout: float | None = None,
-                     retries: int | None = None, in_progress_timeout: float = 10.0) -> float:
+                     retries: int | None = None, in_progress_timeout: float = 10.0,
+                     confirmed_by: Callable[[], bool] | None = None) -> float:
         """Send COMMAND_LONG until its COMMAND_ACK; returns the round trip (s) of the answered send.
 
-        Raises ``CommandDeniedError`` (DENIED / TEMPORARILY_REJECTED / FAILED), ``CommandUnsupportedError``
-        or ``CommandTimeoutError`` (no ACK after every retry). IN_PROGRESS extends the wait.
+        ``confirmed_by``: the command's effect as the autopilot reports it (armed in the heartbeat,
+        the mode it switches to); once it holds, the command counts as accepted without its ACK
+        (on a lossy link the ACK is lost as often as the command). Raises ``CommandDeniedError``
+        (DENIED / TEMPORARILY_REJECTED / FAILED), ``CommandUnsupportedError`` or
+        ``CommandTimeoutError`` (no ACK and no effect after every retry). IN_PROGRESS extends the wait.
         """
         timeout = self.config.command_timeout_s if timeout is None else timeout
         retries = self.config.command_retries if retries is None else retries
@@ -583,6 +589,7 @@ class MavlinkClient(DriverClient):
         name = _COMMAND_NAMES.get(command, str(command))
         with self._state_lock:
             self._acks.pop(command, None)
+        first_sent = time.monotonic()
         for attempt in range(retries):
             sent = time.monotonic()
             self._send(lambda mav, n=attempt: mav.command_long_send(
@@ -603,6 +610,11 @@ class MavlinkClient(DriverClient):
                         self.stats.command_round_trips.append(round_trip)
                         self._raise_for_result(name, command, int(message.result))
                         return round_trip
+                    if confirmed_by is not None and confirmed_by():
+                        self.stats.commands_confirmed_by_state += 1
+                        log.info("%s: no COMMAND_ACK yet, but the autopilot reports its effect; accepted", name,
+                                 extra={"command": name, "attempt": attempt + 1})
+                        return time.monotonic() - first_sent
                     if self.on_wait is not None:
                         self.on_wait()
                     left = deadline - time.monotonic()
@@ -625,21 +637,26 @@ class MavlinkClient(DriverClient):
         raise CommandError(f"{name}: unexpected result {label}", command, result)
 
     def arm(self, force: bool = False) -> None:
-        self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 21196.0 if force else NAN))
+        self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 21196.0 if force else NAN),
+                          confirmed_by=self.armed)
 
     def disarm(self, force: bool = False) -> None:
-        self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 21196.0 if force else NAN))
+        self.command_long(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 21196.0 if force else NAN),
+                          confirmed_by=lambda: not self.armed())
 
     def takeoff(self) -> None:
         """AUTO.TAKEOFF to the autopilot's MIS_TAKEOFF_ALT (every parameter NaN, as PX4 expects)."""
-        self.command_long(mavlink.MAV_CMD_NAV_TAKEOFF)
+        self.command_long(mavlink.MAV_CMD_NAV_TAKEOFF, confirmed_by=lambda: self.mode() is Px4Mode.AUTO_TAKEOFF
+                          or self.landed_state() in (mavlink.MAV_LANDED_STATE_TAKEOFF, mavlink.MAV_LANDED_STATE_IN_AIR))
 
     def land(self) -> None:
-        self.command_long(mavlink.MAV_CMD_NAV_LAND)
+        self.command_long(mavlink.MAV_CMD_NAV_LAND, confirmed_by=lambda: self.mode() is Px4Mode.AUTO_LAND
+                          or self.landed_state() == mavlink.MAV_LANDED_STATE_LANDING)
 
     def set_mode(self, mode: Px4Mode) -> None:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed() else 0)
-        self.command_long(mavlink.MAV_CMD_DO_SET_MODE, (float(base), float(mode.main), float(mode.sub)))
+        self.command_long(mavlink.MAV_CMD_DO_SET_MODE, (float(base), float(mode.main), float(mode.sub)),
+                          confirmed_by=lambda: self.mode() is mode)
 
     def wait_for_mode(self, mode: Px4Mode, timeout: float = 3.0) -> None:
         self.wait_for(lambda: self.mode() is mode, timeout, f"mode {mode.name} in the heartbeat")
