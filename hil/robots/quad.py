@@ -53,6 +53,7 @@ status) appear as information (``source = "daemon"``).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -444,10 +445,15 @@ class QuadHarness(RobotHarness):
                                  self.command_config(p))
             self._wait_phase(run, "command 2/", time.monotonic() + TAKEOFF_LANDING_S + first.duration + p.settle_s
                              + p.mission_margin_s)
-            run.progress(f"[{run.spec.name}] killing the daemon (SIGKILL) in flight")
-            os.killpg(run.daemon.pid, signal.SIGKILL)
-            run.daemon.wait(5.0)
-            run.exit_codes["daemon"] = None
+            if run.daemon.alive():
+                run.progress(f"[{run.spec.name}] killing the daemon (SIGKILL) in flight")
+                with contextlib.suppress(ProcessLookupError):  # it may exit in the same instant
+                    os.killpg(run.daemon.pid, signal.SIGKILL)
+                run.daemon.wait(5.0)
+                run.exit_codes["daemon"] = None
+            else:  # it gave up before its second command (e.g. a vehicle that never left the ground)
+                run.progress(f"[{run.spec.name}] the daemon exited ({run.daemon.returncode()}) before it could be "
+                             "killed in flight")
             time.sleep(p.offboard_loss_s + 2.0)
         else:
             next_report = time.monotonic() + 5.0
