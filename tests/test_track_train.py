@@ -71,13 +71,16 @@ def test_synthetic_sequences_keep_the_target_in_the_frame_and_are_seeded(source:
 
 
 def test_a_resumed_run_ends_where_a_straight_run_does(tmp_path: Path, source: synthetic.SyntheticSource) -> None:
-    config = ReptileConfig(iterations=6, dev_tasks=2, dev_frames=3, dev_every=3, checkpoint_every=3, task_frames=3)
+    config = ReptileConfig(iterations=6, dev_tasks=2, dev_frames=3, dev_every=3, checkpoint_every=3, task_frames=3,
+                           tracking_dev_sequences=1, tracking_dev_frames=4)
     straight = train(tmp_path / "straight", config, resume=False, threads=1)
     train(tmp_path / "resumed", config, resume=False, threads=1, stop_after=4)
     assert (tmp_path / "resumed" / "checkpoint.npz").is_file()
     resumed = train(tmp_path / "resumed", config, resume=True, threads=1)
     assert resumed["iterations_done"] == straight["iterations_done"] == 6
     assert resumed["curve"] == straight["curve"]
+    assert resumed["tracking_dev_auc"] == straight["tracking_dev_auc"] and set(straight["tracking_dev_auc"]) == \
+        {"final", "best_candidate_score", "random_init"}
     with np.load(tmp_path / "straight" / "checkpoint.npz") as a, np.load(tmp_path / "resumed" / "checkpoint.npz") as b:
         for key in a.files:
             if key.startswith("p_"):

@@ -70,6 +70,8 @@ class ReptileConfig:
     dev_frames: int = 4
     dev_every: int = 250
     checkpoint_every: int = 250
+    tracking_dev_sequences: int = 10
+    tracking_dev_frames: int = 60
     seed: int = 0
 
 
@@ -134,6 +136,21 @@ def dev_score(params: head.Params, tasks: list[DevTask], first_steps: int = 3) -
     return float(np.mean(overlaps))
 
 
+def tracking_dev_auc(params: head.Params, pooler: FeaturePooler, sequences: list[Any]) -> float:
+    """Mean success AUC (OTB one-pass) of the whole tracker started from ``params`` on synthetic
+    development sequences: the selection that matters (the candidate score above does not see
+    drift over a long sequence)."""
+    from onboard.perception.tracking.otb import score_sequence, track_frames
+    from onboard.perception.tracking.reptile import ReptileTracker
+
+    aucs = []
+    for sequence in sequences:
+        tracker = ReptileTracker(pooler, {k: v.copy() for k, v in params.items()})
+        result = track_frames(tracker, iter(sequence.frames), Box(*sequence.boxes[0]), len(sequence.frames), None)
+        aucs.append(score_sequence(result.boxes, sequence.boxes).auc)
+    return float(np.mean(aucs))
+
+
 def _update_bn(params: head.Params, features: np.ndarray, momentum: float, first: bool) -> None:
     """Move the BN statistics towards this task's activations under the current θ (the first task's
     statistics are taken whole)."""
@@ -185,6 +202,7 @@ def train(out: Path, config: ReptileConfig, resume: bool, threads: int = 2,
     params = head.init_params(pooler.channels, np.random.default_rng(config.seed))
     curve: list[dict[str, float]] = []
     start = 0
+    started_commit = "unknown"
     baseline = dev_score(params, dev_tasks)
     best = (baseline, 0, {k: v.copy() for k, v in params.items()})
     if resume and checkpoint.is_file():
@@ -195,8 +213,10 @@ def train(out: Path, config: ReptileConfig, resume: bool, threads: int = 2,
             rng.bit_generator.state = json.loads(str(data["rng"]))
             curve = json.loads(str(data["curve"]))
             best = (float(data["best_score"]), int(data["best_iteration"]), best_params)
+            started_commit = str(data["commit"]) if "commit" in data.files else "unknown"
         print(f"reptile: resumed at iteration {start}", file=sys.stderr)
     labels = np.r_[np.ones(config.positives, np.int64), np.zeros(config.negatives, np.int64)]
+    training_commit = started_commit if resume and checkpoint.is_file() else source_commit()
     t0 = time.monotonic()
     done = start
     for iteration in range(start, config.iterations):
@@ -232,13 +252,26 @@ def train(out: Path, config: ReptileConfig, resume: bool, threads: int = 2,
                                **{f"b_{k}": v for k, v in best[2].items()},
                                "iteration": np.int64(done), "rng": json.dumps(rng.bit_generator.state),
                                "curve": json.dumps(curve), "best_score": np.float64(best[0]),
-                               "best_iteration": np.int64(best[1])})
+                               "best_iteration": np.int64(best[1]), "commit": training_commit})
         if leaving:
             break
-    _save(out / "head.npz", best[2])
-    record = {"config": asdict(config), "iterations_done": done,
+    # The shipped head: of the final θ, the best candidate-score θ and a random initialisation, the one
+    # whose whole tracker follows the development sequences best.
+    tracking_source = SyntheticSource("val", SyntheticConfig(frames=config.tracking_dev_frames))
+    tracking_rng = np.random.default_rng(20_000 + config.seed)
+    sequences = [make_sequence(tracking_source, tracking_rng) for _ in range(config.tracking_dev_sequences)]
+    random_init = head.init_params(pooler.channels, np.random.default_rng(config.seed))
+    contenders = {"final": params, "best_candidate_score": best[2], "random_init": random_init}
+    tracking = {name: tracking_dev_auc(p, pooler, sequences) for name, p in contenders.items()}
+    chosen = max(("final", "best_candidate_score"), key=lambda n: tracking[n])
+    print(f"reptile: tracker AUC on {len(sequences)} development sequences: "
+          + ", ".join(f"{n} {v:.3f}" for n, v in tracking.items()) + f"; shipping {chosen}", file=sys.stderr)
+    _save(out / "head.npz", contenders[chosen])
+    record = {"config": asdict(config), "iterations_done": done, "chosen": chosen,
+              "tracking_dev_auc": tracking,
               "dev_baseline_random_init": baseline, "dev_best": best[0],
-              "best_iteration": best[1], "curve": curve, "commit": source_commit(),
+              "best_iteration": best[1], "curve": curve, "commit": training_commit,
+              "selection_commit": source_commit(),
               "feature_model": FEATURE_MODEL, "threads": threads}
     (out / "curve.json").write_text(json.dumps(record, indent=2) + "\n")
     _plot(out / "curve.png", curve, baseline)
@@ -295,8 +328,10 @@ def main(argv: list[str] | None = None, prog: str = "python -m models_onnx.track
         parser.error("--iterations and --inner-steps must be >= 1")
     config = ReptileConfig(iterations=args.iterations, inner_steps=args.inner_steps, seed=args.seed)
     record = train(args.out, config, args.resume, args.threads, args.stop_after)
-    print(f"reptile: best dev mean IoU {record['dev_best']:.3f} at iteration {record['best_iteration']} "
-          f"(random initialisation {record['dev_baseline_random_init']:.3f}); head in {args.out / 'head.npz'}")
+    print(f"reptile: best candidate score {record['dev_best']:.3f} at iteration {record['best_iteration']} "
+          f"(random initialisation {record['dev_baseline_random_init']:.3f}); head ({record['chosen']} θ, tracker "
+          f"AUC {record['tracking_dev_auc'][record['chosen']]:.3f} on the development sequences) in "
+          f"{args.out / 'head.npz'}")
     if args.ship:
         print(f"shipped {ship(args.out)}")
     return 0
