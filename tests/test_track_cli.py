@@ -131,6 +131,19 @@ def test_football1_with_nanotrack_in_its_regression_band(tmp_path: Path) -> None
     assert row["precision_20"] >= 0.9
 
 
+def test_football1_with_the_reptile_tracker_in_its_regression_band(tmp_path: Path) -> None:
+    data = track.default_data_dir()
+    if not (data / "Football1" / "groundtruth_rect.txt").is_file():
+        pytest.skip(f"OTB Football1 not found in {data} (set JETBRIDGE_OTB_DATA)")
+    assert _track("eval", "--data", str(data), "--sequence", "Football1", "--tracker", "reptile",
+                  "--out", str(tmp_path), "--threads", "2") == 0
+    row = json.loads((tmp_path / "eval.json").read_text())["trackers"]["reptile"]["sequences"]["Football1"]
+    # A regression band around the value measured when the head was shipped (AUC 0.660, P@20 0.932;
+    # the tracker is seeded, so the figure moves only with the code, the models or the libraries).
+    assert row["auc"] == pytest.approx(0.660, abs=0.08) and row["precision_20"] >= 0.8
+    assert row["failures"] == 0 and np.isfinite(row["update_p50_ms"])
+
+
 def test_an_unavailable_tracker_is_reported_and_the_others_run(synthetic_otb: Path, tmp_path: Path,
                                                                capsys: pytest.CaptureFixture[str]) -> None:
     assert _track("eval", "--data", str(synthetic_otb), "--out", str(tmp_path), "--tracker", "opencv-csrt",

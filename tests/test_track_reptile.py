@@ -172,3 +172,21 @@ def test_bad_initial_boxes_and_a_missing_head_are_clear_errors(tmp_path) -> None
         ReptileTracker.from_options(_Options(), head_init="random").update(frames[0])
     with pytest.raises(TrackerError, match="is not there"):
         ReptileTracker.from_options(_Options(), head_init=tmp_path / "none.npz")
+
+
+def test_the_shipped_head_is_the_recorded_one_and_fits_the_feature_model() -> None:
+    import hashlib
+    import json
+    from pathlib import Path
+
+    from onboard.perception.tracking.reptile import HEAD_INIT, load_head
+
+    models = Path(__file__).resolve().parents[1] / "models_onnx"
+    record = json.loads((models / HEAD_INIT).with_suffix(".json").read_text())
+    assert hashlib.sha256((models / HEAD_INIT).read_bytes()).hexdigest() == record["sha256"]
+    assert record["feature_model"] == "tracker_features_v2" and len(record["commit"]) == 40
+    assert "OTB never used" in record["data"] and record["chosen"] in record["tracking_dev_auc"]
+    params = load_head(models / HEAD_INIT)
+    assert params["w5"].shape == (48 * 9, head.FILTERS) and np.all(params["var5"] > 0)
+    tracker = ReptileTracker.from_options(_Options())
+    assert tracker.initial["wf"].shape == (head.FILTERS, 2)
