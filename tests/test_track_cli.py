@@ -317,6 +317,18 @@ def test_the_command_is_a_declared_plugin(capsys: pytest.CaptureFixture[str]) ->
     assert "track eval" in capsys.readouterr().out
 
 
+def test_track_train_is_the_models_plugin(capsys: pytest.CaptureFixture[str]) -> None:
+    declared = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["entry-points"]
+    assert declared["jetbridge.track_commands"]["train"] == "models_onnx.tracking.train:main"
+    if "train" not in {ep.name for ep in entry_points(group=track.TRACK_PLUGINS)}:
+        assert _track("train", "--help") == 2
+        assert "not in this install" in capsys.readouterr().err
+        return
+    with pytest.raises(SystemExit) as exc:
+        _track("train", "--help")
+    assert exc.value.code == 0 and capsys.readouterr().out.startswith("usage: jetbridge track train")
+
+
 # ------------------------------------------------------------------------------------ registry, models
 def test_registry_names_and_unknown_tracker() -> None:
     from onboard.perception.tracking.registry import TRACKERS, make_tracker

@@ -608,12 +608,32 @@ def _join_negative_init(argv: list[str]) -> list[str]:
     return out
 
 
+#: Entry-point group of ``jetbridge track`` subcommands that live above onboard (``train``).
+TRACK_PLUGINS = "jetbridge.track_commands"
+
+
+def _run_train(prog: str, argv: list[str]) -> int:
+    """``jetbridge track train``: the meta-training registered under :data:`TRACK_PLUGINS` (it needs the
+    project's models_onnx package and CamVid, which a robot's base install may lack)."""
+    from importlib.metadata import entry_points
+
+    found = [ep for ep in entry_points(group=TRACK_PLUGINS) if ep.name == "train"]
+    if not found:
+        print(f"{prog} train: error: the meta-training is not in this install (it comes with the project's "
+              "models_onnx package: pip install -e . from the source tree)", file=sys.stderr)
+        return EXIT_ERROR
+    try:
+        train_main = found[0].load()
+    except ImportError as exc:
+        print(f"{prog} train: error: the meta-training cannot load here: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    return int(train_main(argv, prog=f"{prog} train"))
+
+
 def _dispatch(args: argparse.Namespace) -> int:
     prog = args.track_prog
-    if args.target == "train":  # the head's offline meta-training (PC side; models_onnx.tracking.train)
-        from models_onnx.tracking.train import main as train_main
-
-        return train_main(args.rest, prog=f"{prog} train")
+    if args.target == "train":  # the head's offline meta-training, a plugin of the PC side (models_onnx)
+        return _run_train(prog, args.rest)
     if args.target == "eval":
         prog, sub = f"{prog} eval", _eval_parser(f"{prog} eval")
         parsed = sub.parse_args(args.rest)
