@@ -170,6 +170,24 @@ def test_going_safe_is_judged_from_the_controllers_record() -> None:
     assert not late["stopped_driving_after"].passed and not late["daemon_exit_code"].passed
 
 
+def test_a_motor_errors_idle_stamped_just_before_its_fault_edge_counts() -> None:
+    """The simulator stamps the fault's edge and the IDLE it causes microseconds apart in either order
+    (seen in the full matrix: the IDLE 0.1 ms before the edge gave no figure and failed the cell)."""
+    plan = fault_plan("sphere", "motor-error")
+    edge = T0 + 3.0
+    events = [{"node": 0, "t": edge - 1e-4, "axis_state": IDLE, "axis_error": 32, "since_last_set_input_vel_s": 0.007},
+              {"node": 1, "t": edge + 0.095, "axis_state": IDLE, "axis_error": 0, "since_last_set_input_vel_s": 0.002}]
+    sim = record(on_reference, axis_events=events, duration_s=6.0, stream_until=3.05)
+    sim["/sim/fault"] = [Rec(edge, {"kind": "motor_error", "edge": "start", "plan_t": 3.0, "params": {"node": 0.0}})]
+    f = by_name(judge_records(sim, "line-centre-motion", PARAMS, plan, {"simulator": 0, "daemon": 3}))
+    assert f["other_axis_idle_after_motor_error"].value == pytest.approx(0.0951, abs=1e-3)
+    assert f["other_axis_idle_after_motor_error"].passed and f["axes_idle_after_fault"].passed
+    late = [dict(events[0], t=edge - 0.05), events[1]]  # 50 ms before the fault: not caused by it
+    sim["/sim/axis/state"] = [Rec(e["t"], e) for e in late]
+    f = by_name(judge_records(sim, "line-centre-motion", PARAMS, plan, {"simulator": 0, "daemon": 3}))
+    assert f["other_axis_idle_after_motor_error"].value is None
+
+
 def test_stuck_fails_on_progress_not_on_distance() -> None:
     def held(t: float) -> tuple[float, float]:
         return min(float(reference_progress(t, 0.3, 2.0)), 0.1), 0.0

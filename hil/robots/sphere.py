@@ -479,9 +479,14 @@ def watchdog_figures(sim: Mapping[str, list], p: SphereParams, since_wall: float
     return figures
 
 
+#: The simulator stamps a fault's edge and the axis state it causes microseconds apart, in either
+#: order (s): an IDLE this close before a time still counts as after it.
+SAME_INSTANT_S = 0.002
+
+
 def _first_idle_after(sim: Mapping[str, list], node: int, t: float) -> float | None:
-    return next((float(r.t) for r in sim.get("/sim/axis/state", []) if r.payload["node"] == node and r.t >= t
-                 and r.payload["axis_state"] == int(AxisState.IDLE)), None)
+    return next((float(r.t) for r in sim.get("/sim/axis/state", []) if r.payload["node"] == node
+                 and r.t >= t - SAME_INSTANT_S and r.payload["axis_state"] == int(AxisState.IDLE)), None)
 
 
 def _fault_figures(sim: Mapping[str, list], p: SphereParams, plan: FaultPlan, relay_stats: Mapping[str, Any] | None,
