@@ -163,6 +163,28 @@ def test_bench_select_writes_the_choice_into_a_lanes_config(tmp_path: Path,
     assert pipeline.method == "segnet"  # the daemon's pipeline runs what was chosen
 
 
+def test_bench_select_writes_the_choice_into_a_track_config(tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """The track daemon's [target] table takes the choice for its feature model, and the reptile
+    tracker the daemon builds runs what was chosen."""
+    from onboard.daemons.track import TrackDaemonConfig
+    from onboard.perception.tracking.registry import TrackerOptions, make_tracker
+
+    config, choice = tmp_path / "track.toml", tmp_path / "choice.json"
+    config.write_text((ROOT / "docs/examples/track.toml").read_text())
+    rc = main(["bench", "--select", "--quick", "--engines", "opencv", "--threads", "1", "--iterations", "3",
+               "--write-config", str(config), "--choice-out", str(choice)])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "choice tracker_features_v2: tracker_features_v2 opencv fp32 cpu x1" in out
+    target = load_config(config, TrackDaemonConfig).target
+    assert (target.model, target.engine, target.threads, target.providers) == \
+        ("tracker_features_v2", "opencv", 1, ("cpu",))
+    tracker = make_tracker("reptile-random-init", TrackerOptions(threads=target.threads, model=target.model,
+                                                                 engine=target.engine, providers=target.providers))
+    assert type(tracker.pooler.model.session).__name__ == "OpenCVSession"  # type: ignore[attr-defined]
+
+
 def test_bench_select_refuses_options_that_do_not_fit(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "--quick"]) == 2
     assert "--quick only go with --select" in capsys.readouterr().err

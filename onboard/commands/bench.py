@@ -237,7 +237,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 # ---------------------------------------------------------------------------------------- --select
 
 #: daemon → the table of its configuration that names its model (keys model, engine, threads, providers).
-MODEL_TABLES: dict[str, str] = {"lanes": "lanes"}
+MODEL_TABLES: dict[str, str] = {"lanes": "lanes", "track": "target"}
 CHOICE_NOTE = "chosen by jetbridge bench --select"
 CHOICE_SUFFIX = ".runtime.json"
 DEFAULT_CHOICE_FILE = "runtime_choice.json"

@@ -55,7 +55,9 @@ LATENCY_WINDOW = 100
 
 @dataclass(frozen=True)
 class TargetConfig:
-    """The tracker (a name of ``onboard.perception.tracking.registry``) and where the target comes from."""
+    """The tracker (a name of ``onboard.perception.tracking.registry``) and where the target comes from;
+    the reptile trackers' feature model runs as ``model``, ``engine``, ``threads``, ``providers`` say
+    (``jetbridge bench --select`` and ``deploy install`` write the fastest that agrees here)."""
 
     tracker: str = "reptile"
     init_box: tuple[float, ...] | None = None
@@ -64,10 +66,19 @@ class TargetConfig:
     seed: int = 0
     lost_after_frames: int = bounded(10, ge=1, le=10_000, doc="frames in a row without the target: lost")
     nanotrack_dir: Path | None = None
+    model: str = "tracker_features_v2"
+    engine: str = "onnxruntime"
+    providers: tuple[str, ...] = ("cpu",)
 
     def __post_init__(self) -> None:
+        from onboard.runtime.models import ENGINES
+
         if self.tracker not in TRACKERS:
             raise ValueError(f"unknown tracker {self.tracker!r}; known: {', '.join(TRACKERS)}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if not self.providers:
+            raise ValueError("providers must name at least one execution provider")
         if self.init_box is not None and (len(self.init_box) != 4 or min(self.init_box[2:]) <= 1.0
                                           or not np.isfinite(self.init_box).all()):
             raise ValueError(f"init_box must be [x, y, w, h] with w, h > 1 px, got {list(self.init_box)}")
@@ -144,7 +155,8 @@ class TrackDaemon(LifecycleDaemon[TrackDaemonConfig]):
         self._jsonl = open(out.jsonl, "w", encoding="utf-8") if out.jsonl is not None else None  # noqa: SIM115
         self.tracker = self._given_tracker or make_tracker(
             target.tracker, TrackerOptions(threads=target.threads, nanotrack_dir=target.nanotrack_dir,
-                                           seed=target.seed))
+                                           seed=target.seed, model=target.model, engine=target.engine,
+                                           providers=target.providers))
         self._capture, self.source_fps = open_capture(self.config.source)
 
     def on_activate(self) -> None:

@@ -24,6 +24,9 @@ class TrackerOptions:
     threads: int = 2
     nanotrack_dir: Path | None = None
     seed: int = 0
+    model: str = "tracker_features_v2"  # the reptile trackers' feature model, engine and providers
+    engine: str = "onnxruntime"
+    providers: tuple[str, ...] = ("cpu",)
 
 
 Factory = Callable[[TrackerOptions], Tracker]

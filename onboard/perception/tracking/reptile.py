@@ -112,9 +112,11 @@ class ReptileTracker:
 
         threads = int(getattr(options, "threads", 2))
         seed = int(getattr(options, "seed", 0))
+        session = SessionConfig(providers=tuple(getattr(options, "providers", ("cpu",))), intra_op_threads=threads,
+                                engine=str(getattr(options, "engine", "onnxruntime")))
         try:
             manifest = Manifest.load(getattr(options, "manifest", None))
-            model = load_model(FEATURE_MODEL, SessionConfig(intra_op_threads=threads), manifest)
+            model = load_model(str(getattr(options, "model", FEATURE_MODEL)), session, manifest)
         except ModelError as exc:
             raise TrackerError(f"the reptile tracker's feature model: {exc}") from exc
         pooler = FeaturePooler(model)
