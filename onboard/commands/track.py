@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from core.jsonutil import to_jsonable
-from onboard.commands.segment import VIDEO_SUFFIXES, SegmentError, collect_sources, iter_frames
+from onboard.commands.segment import VIDEO_SUFFIXES, SegmentError, collect_sources, iter_frames, prepare_out_dir
 from onboard.perception.tracking.otb import (
     PRECISION_AT_PX,
     PRECISION_THRESHOLDS_PX,
@@ -111,18 +111,6 @@ class Progress:
         if self.tty:
             self.stream.write("\n")
             self.stream.flush()
-
-
-def _prepare_out(path: Path) -> Path:
-    if path.exists() and not path.is_dir():
-        raise TrackCommandError(f"output folder {path} exists and is not a folder")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise TrackCommandError(f"cannot create output folder {path}: {exc.strerror or exc}") from exc
-    if not os.access(path, os.W_OK | os.X_OK):
-        raise TrackCommandError(f"output folder {path} is not writable")
-    return path
 
 
 def _write_text(path: Path, text: str) -> None:
@@ -248,7 +236,7 @@ def run_track(args: argparse.Namespace) -> int:
     if first is None:
         raise TrackCommandError(f"no frames in {source}")
     _check_inside(init, first, args.init)
-    _prepare_out(out)
+    prepare_out_dir(out)
     overlay = _Overlay(out / OVERLAY_NAME, fps)
     progress = Progress(f"track: {args.tracker}")
     try:
@@ -423,13 +411,15 @@ def run_eval(args: argparse.Namespace) -> int:
         print(f"jetbridge track eval: {name} unavailable, left out: {reason}", file=sys.stderr)
     if not names:
         raise TrackCommandError(f"no tracker available among {', '.join(requested)}")
-    out = _prepare_out(Path(args.out))
+    out = Path(args.out)
+    prepare_out_dir(out)
 
     trackers: dict[str, Any] = {}
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     means: dict[str, tuple[float, float]] = {}
     for name in names:
-        folder = _prepare_out(out / name)
+        folder = out / name
+        prepare_out_dir(folder)
         rows: dict[str, Any] = {}
         scores: list[SequenceScore] = []
         updates = update_s = frames = wall = 0.0

@@ -238,6 +238,74 @@ class SequentialReader:
         self._capture.release()
 
 
+class FrameFeed:
+    """A camera daemon's source as its steps take frames: opened at configuration (``capture``, its
+    ``fps``), read by the reader its kind asks for once started (a camera's or a paced file's newest
+    frame on a thread of its own, or every frame of a file in order), closed at the end. ``take``
+    gives the next frame or None; after None, ``done`` says whether the source has ended (or
+    ``max_frames`` were processed) so the daemon stops. SourceError when a camera stops delivering,
+    a file gives no frame at all, or no frame comes for ``frame_timeout_s``."""
+
+    def __init__(self, config: SourceConfig) -> None:
+        self.config = config
+        self.capture: cv2.VideoCapture | None
+        self.capture, self.fps = open_capture(config)
+        self.reader: LatestFrameReader | SequentialReader | None = None
+        self.done = False
+        self._waited = 0.0
+
+    @property
+    def started(self) -> bool:
+        return self.reader is not None
+
+    def start(self) -> None:
+        src, capture = self.config, self.capture
+        assert capture is not None
+        if src.live:
+            self.reader = LatestFrameReader(capture)
+        elif src.file_pace == "realtime":
+            self.reader = LatestFrameReader(capture, pace_fps=self.fps)
+        else:
+            self.reader = SequentialReader(capture, self.fps)
+        self.capture = None  # the reader owns (and releases) it now
+
+    def take(self, processed: int) -> CapturedFrame | None:
+        """The next frame (waiting up to 0.1 s for one), ``processed`` frames having been handled."""
+        src, reader = self.config, self.reader
+        assert reader is not None
+        if src.max_frames is not None and processed >= src.max_frames:
+            log.info("frame limit reached", extra={"max_frames": src.max_frames})
+            self.done = True
+            return None
+        frame = reader.next(0.1)
+        if frame is None:
+            if reader.ended:
+                if src.live:
+                    raise SourceError(f"camera {src.endpoint} stopped delivering frames")
+                if processed == 0:
+                    raise SourceError(f"no frame could be read from {src.endpoint}")
+                log.info("end of the video", extra={"endpoint": src.endpoint})
+                self.done = True
+                return None
+            self._waited += 0.1
+            if self._waited >= src.frame_timeout_s:
+                raise SourceError(f"no frame from {src.endpoint} for {src.frame_timeout_s:g} s")
+            return None
+        self._waited = 0.0
+        return frame
+
+    def stop(self) -> None:
+        """Stop reading (deactivation)."""
+        if self.reader is not None:
+            self.reader.close()
+
+    def release(self) -> None:
+        """Release a capture that was never started (finalisation)."""
+        if self.capture is not None:
+            self.capture.release()
+            self.capture = None
+
+
 # -------------------------------------------------------------------------------------- daemon
 class LanesDaemon(LifecycleDaemon[LanesDaemonConfig]):
     """The lanes daemon on the one lifecycle (``onboard.runtime.lifecycle``): configure opens the
@@ -253,20 +321,18 @@ class LanesDaemon(LifecycleDaemon[LanesDaemonConfig]):
         self._given_pipeline = pipeline
         self.pipeline: LanePipeline | None = None
         self.source_fps = 30.0
+        self.feed: FrameFeed | None = None
         self.jsonl: TextIO | None = None
         self.frames = 0
         self.dropped = 0
         self.found = 0
         self.warnings = {DepartureState.LEFT.value: 0, DepartureState.RIGHT.value: 0}
-        self._capture: cv2.VideoCapture | None = None
-        self._reader: LatestFrameReader | SequentialReader | None = None
         self._latency: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._video: cv2.VideoWriter | None = None
         self._t0 = time.monotonic()
         self._cpu0 = time.process_time()
         self._last_result: LaneResult | None = None
         self._last_frame_at: float | None = None  # monotonic s
-        self._waited = 0.0
         self._image_gate = foxglove.RateGate(config.output.foxglove_image_hz)
 
     # ------------------------------------------------------------------------------ lifecycle
@@ -277,19 +343,15 @@ class LanesDaemon(LifecycleDaemon[LanesDaemonConfig]):
                 path.parent.mkdir(parents=True, exist_ok=True)
         self.jsonl = open(out.jsonl, "w", encoding="utf-8") if out.jsonl is not None else None  # noqa: SIM115
         self.pipeline = self._given_pipeline or LanePipeline.from_config(self.config.lanes)
-        self._capture, self.source_fps = open_capture(self.config.source)
-        _warm_up(self.pipeline, self._capture)
+        self.feed = FrameFeed(self.config.source)
+        self.source_fps = self.feed.fps
+        assert self.feed.capture is not None
+        _warm_up(self.pipeline, self.feed.capture)
 
     def on_activate(self) -> None:
-        src, capture = self.config.source, self._capture
-        assert capture is not None and self.pipeline is not None
-        if src.live:
-            self._reader = LatestFrameReader(capture)
-        elif src.file_pace == "realtime":
-            self._reader = LatestFrameReader(capture, pace_fps=self.source_fps)
-        else:
-            self._reader = SequentialReader(capture, self.source_fps)
-        self._capture = None  # the reader owns (and releases) it now
+        src, feed = self.config.source, self.feed
+        assert feed is not None and self.pipeline is not None
+        feed.start()
         self._t0, self._cpu0 = time.monotonic(), time.process_time()
         log.info("running", extra={"endpoint": src.endpoint, "live": src.live, "fps": self.source_fps,
                                    "method": self.pipeline.method, "camera": self.config.lanes.camera})
@@ -299,41 +361,25 @@ class LanesDaemon(LifecycleDaemon[LanesDaemonConfig]):
 
     def step(self, tick: LoopTick | None) -> bool | None:
         """Process the newest frame (waiting up to 0.1 s for one); False at the end of the source."""
-        src, reader = self.config.source, self._reader
-        assert reader is not None
-        if src.max_frames is not None and self.frames >= src.max_frames:
-            log.info("frame limit reached", extra={"max_frames": src.max_frames})
-            return False
-        frame = reader.next(0.1)
+        assert self.feed is not None
+        frame = self.feed.take(self.frames)
         if frame is None:
-            if reader.ended:
-                if src.live:
-                    raise SourceError(f"camera {src.endpoint} stopped delivering frames")
-                if self.frames == 0:
-                    raise SourceError(f"no frame could be read from {src.endpoint}")
-                log.info("end of the video", extra={"endpoint": src.endpoint})
-                return False
-            self._waited += 0.1
-            if self._waited >= src.frame_timeout_s:
-                raise SourceError(f"no frame from {src.endpoint} for {src.frame_timeout_s:g} s")
-            return None
-        self._waited = 0.0
+            return False if self.feed.done else None
         self.process(frame)
         return None
 
     def on_deactivate(self) -> None:
-        if self._reader is not None:
-            self._reader.close()
+        if self.feed is not None:
+            self.feed.stop()
 
     def on_finalize(self) -> None:
         try:
             if self._video is not None:
                 self._video.release()
                 self._video = None
-            if self._capture is not None:
-                self._capture.release()
-                self._capture = None
-            if self._reader is not None:
+            if self.feed is not None:
+                self.feed.release()
+            if self.feed is not None and self.feed.started:
                 summary = self.summary()
                 log.info("lanes stopped", extra=summary)
                 if self.telemetry is not None:
@@ -345,7 +391,7 @@ class LanesDaemon(LifecycleDaemon[LanesDaemonConfig]):
                 self.jsonl = None
 
     def health_fields(self) -> dict[str, Any]:
-        return self.summary() if self._reader is not None else {}
+        return self.summary() if self.feed is not None and self.feed.started else {}
 
     def metrics_sample(self, sample: MetricsSample) -> None:
         """At a scrape: frames processed and dropped, warnings raised, the age (s) of the last

@@ -30,15 +30,7 @@ import numpy as np
 
 from core.jsonutil import to_jsonable
 from core.logging import get_logger
-from onboard.daemons.lanes import (
-    CapturedFrame,
-    LanesOutputConfig,
-    LatestFrameReader,
-    SequentialReader,
-    SourceConfig,
-    SourceError,
-    open_capture,
-)
+from onboard.daemons.lanes import CapturedFrame, FrameFeed, LanesOutputConfig, SourceConfig, SourceError
 from onboard.perception.tracking.registry import TRACKERS, TrackerOptions, make_tracker
 from onboard.perception.tracking.types import Box, Tracker, TrackerError
 from onboard.runtime import foxglove
@@ -135,12 +127,10 @@ class TrackDaemon(LifecycleDaemon[TrackDaemonConfig]):
         self._misses = 0
         self._pending: Box | None = Box(*config.target.init_box) if config.target.init_box else None
         self._target_mtime: float | None = None
-        self._capture: cv2.VideoCapture | None = None
-        self._reader: LatestFrameReader | SequentialReader | None = None
+        self.feed: FrameFeed | None = None
         self._latency: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._jsonl: TextIO | None = None
         self._video: cv2.VideoWriter | None = None
-        self._waited = 0.0
         self._t0 = time.monotonic()
         self._cpu0 = time.process_time()
         self._last_frame_at: float | None = None
@@ -157,58 +147,38 @@ class TrackDaemon(LifecycleDaemon[TrackDaemonConfig]):
             target.tracker, TrackerOptions(threads=target.threads, nanotrack_dir=target.nanotrack_dir,
                                            seed=target.seed, model=target.model, engine=target.engine,
                                            providers=target.providers))
-        self._capture, self.source_fps = open_capture(self.config.source)
+        self.feed = FrameFeed(self.config.source)
+        self.source_fps = self.feed.fps
 
     def on_activate(self) -> None:
-        src, capture = self.config.source, self._capture
-        assert capture is not None and self.tracker is not None
-        if src.live:
-            self._reader = LatestFrameReader(capture)
-        elif src.file_pace == "realtime":
-            self._reader = LatestFrameReader(capture, pace_fps=self.source_fps)
-        else:
-            self._reader = SequentialReader(capture, self.source_fps)
-        self._capture = None
+        src, feed = self.config.source, self.feed
+        assert feed is not None and self.tracker is not None
+        feed.start()
         self._t0, self._cpu0 = time.monotonic(), time.process_time()
         log.info("running", extra={"endpoint": src.endpoint, "live": src.live, "fps": self.source_fps,
                                    "tracker": self.tracker.name})
         self._event("started", endpoint=src.endpoint, tracker=self.tracker.name, fps=self.source_fps)
 
     def step(self, tick: LoopTick | None) -> bool | None:
-        src, reader = self.config.source, self._reader
-        assert reader is not None
-        if src.max_frames is not None and self.frames >= src.max_frames:
-            return False
-        frame = reader.next(0.1)
+        assert self.feed is not None
+        frame = self.feed.take(self.frames)
         if frame is None:
-            if reader.ended:
-                if src.live:
-                    raise SourceError(f"camera {src.endpoint} stopped delivering frames")
-                if self.frames == 0:
-                    raise SourceError(f"no frame could be read from {src.endpoint}")
-                log.info("end of the video", extra={"endpoint": src.endpoint})
-                return False
-            self._waited += 0.1
-            if self._waited >= src.frame_timeout_s:
-                raise SourceError(f"no frame from {src.endpoint} for {src.frame_timeout_s:g} s")
-            return None
-        self._waited = 0.0
+            return False if self.feed.done else None
         self.process(frame)
         return None
 
     def on_deactivate(self) -> None:
-        if self._reader is not None:
-            self._reader.close()
+        if self.feed is not None:
+            self.feed.stop()
 
     def on_finalize(self) -> None:
         try:
             if self._video is not None:
                 self._video.release()
                 self._video = None
-            if self._capture is not None:
-                self._capture.release()
-                self._capture = None
-            if self._reader is not None:
+            if self.feed is not None:
+                self.feed.release()
+            if self.feed is not None and self.feed.started:
                 summary = self.summary()
                 log.info("tracker stopped", extra=summary)
                 self._event("stopped", **summary)
@@ -220,7 +190,7 @@ class TrackDaemon(LifecycleDaemon[TrackDaemonConfig]):
                 self._jsonl = None
 
     def health_fields(self) -> dict[str, Any]:
-        return self.summary() if self._reader is not None else {}
+        return self.summary() if self.feed is not None and self.feed.started else {}
 
     def metrics_sample(self, sample: MetricsSample) -> None:
         sample.counter("frames_processed", "Frames run through the tracker.", self.frames)
