@@ -22,11 +22,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from models_onnx.manifest_io import MODELS_DIR, PARITY_SEED, source_commit, write_entry
+from onboard.perception.tracking.features import CROP_SIZE, POOLED, SAMPLING_RATIO, STRIDE
 
-CROP_SIZE = 255
-STRIDE = 16
-POOLED = 5
-SAMPLING_RATIO = 2
+# the geometry the onboard pooler feeds and reads (one definition, onboard.perception.tracking.features)
 OPSET = 16  # RoiAlign's coordinate_transformation_mode
 #: the published files and the first 16 hex digits of their SHA-256 (../shared/models/nanotrack/README.md)
 BACKBONES = {"v2": ("nanotrack_backbone_sim_v2.onnx", "530bdd0cd00f19af", 48),

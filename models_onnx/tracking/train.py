@@ -42,13 +42,12 @@ from models_onnx.manifest_io import MODELS_DIR, source_commit
 from models_onnx.tracking.synthetic import SyntheticConfig, SyntheticSource, make_sequence
 from onboard.perception.tracking import head
 from onboard.perception.tracking.features import FeaturePooler, search_region
-from onboard.perception.tracking.reptile import FEATURE_MODEL, HEAD_INIT
-from onboard.perception.tracking.samples import SampleSpec, draw, draw_by_iou
+from onboard.perception.tracking.reptile import FEATURE_MODEL, HEAD_INIT, ReptileTrackerConfig
+from onboard.perception.tracking.samples import draw, draw_by_iou
 from onboard.perception.tracking.types import Box, iou
 
-POSITIVE = SampleSpec("gaussian", 0.1, 1.3, 1.0)
-NEGATIVE = SampleSpec("uniform", 1.0, 1.6, 1.0)
-CANDIDATES = SampleSpec("gaussian", 0.6, 1.05, 1.0)
+_TRACKER = ReptileTrackerConfig()  # the online tracker's sampling, the same in meta-training
+POSITIVE, NEGATIVE, CANDIDATES = _TRACKER.positive_spec, _TRACKER.negative_spec, _TRACKER.candidate_spec
 
 
 @dataclass(frozen=True)

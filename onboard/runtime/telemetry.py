@@ -283,9 +283,9 @@ class TelemetryWriter:
             self._dirty = True
             if time.monotonic() - self._last_flush >= self.flush_interval:
                 self._flush_now()
-            schema_name, schema = self._topics[topic]
-        if self.live is not None:
-            self.live.publish(topic, schema_name, schema, data, ns)
+            registered = self._topics[topic] if self.live is not None else None
+        if registered is not None and self.live is not None:
+            self.live.publish(topic, *registered, data, ns)
 
     def flush(self) -> None:
         """Push everything written so far to the OS (and to disk if ``fsync``)."""

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from onboard.perception.tracking import head
 from onboard.perception.tracking.roi_align import roi_align
 from onboard.perception.tracking.types import Box
 from onboard.runtime.models import LoadedModel
@@ -25,8 +26,8 @@ __all__ = ["CROP_SIZE", "FeaturePooler", "SearchRegion", "search_region"]
 CROP_SIZE = 255
 EXEMPLAR_SIZE = 127
 STRIDE = 16
-POOLED = 5
-SAMPLING_RATIO = 2  # the graph's RoiAlign (models_onnx.tracking.features)
+POOLED = head.POOLED  # the side the head takes
+SAMPLING_RATIO = 2  # the graph's RoiAlign (models_onnx.tracking.features builds it with these)
 
 
 @dataclass(frozen=True)

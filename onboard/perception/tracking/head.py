@@ -24,7 +24,7 @@ __all__ = ["TRAINED", "Adam", "AdamConfig", "Params", "forward", "init_params", 
 Params = dict[str, np.ndarray]
 
 FILTERS = 128
-POOLED = 5
+POOLED = 5  # the pooled features' side (onboard.perception.tracking.features.POOLED)
 KERNEL = 3
 OUT = POOLED - KERNEL + 1  # conv5's output side (3)
 BN_EPS = 1e-5
