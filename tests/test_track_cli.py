@@ -238,9 +238,11 @@ def _check_run(out: Path, tracker: str) -> np.ndarray:
 
 
 def test_track_a_folder_of_images(square_folder: Path, tmp_path: Path) -> None:
+    # A seeded tracker: OpenCV's MIL draws from a process-wide random state, so its boxes here
+    # depended on how many MIL trackers the process had run before (21–29 px off in some orders).
     assert _track(str(square_folder), "--init", "20,20,24,24", "--out", str(tmp_path), "--tracker",
-                  "opencv-mil") == 0
-    boxes = _check_run(tmp_path, "opencv-mil")
+                  "reptile-random-init") == 0
+    boxes = _check_run(tmp_path, "reptile-random-init")
     truth = _square_frames()[1]
     centre = boxes[:, :2] + boxes[:, 2:] / 2 - truth[:, :2] - truth[:, 2:] / 2
     assert np.hypot(*centre.T).max() < 20
